@@ -270,3 +270,114 @@ def test_cli_stream_answers_before_the_input_ends(tmp_path: Path) -> None:
         if process.poll() is None:
             process.kill()
     assert len(rest.splitlines()) + 1 == len(detections)
+
+
+# --- the per-frame fast paths ------------------------------------------------------------------
+
+
+def _states_towards_planes(scene: Scene, count: int, seed: int) -> np.ndarray:
+    """States 0–1.5 m in front of a plane (some near a corner), moving at 3–40 m/s, mostly at it."""
+    from fmograph.smoother.setup import contact_planes
+
+    planes = contact_planes(scene)
+    rng = np.random.default_rng(seed)
+    camera_point = scene.camera_to_world(np.array([0.0, 0.0, 5.0]))
+    states = np.empty((count, 6))
+    for row in range(count):
+        plane = planes[row % len(planes)]
+        # A point in front of this plane, slid towards the camera's view and, every third state,
+        # towards a second plane (a corner).
+        point = camera_point - (float(plane.normal @ camera_point) - plane.offset) * plane.normal
+        if row % 3 == 0 and len(planes) > 1:
+            other = planes[(row + 1) % len(planes)]
+            point = point - 0.7 * (float(other.normal @ point) - other.offset) * other.normal
+        position = point + rng.uniform(0.0, 1.5) * plane.normal + rng.normal(0.0, 0.3, 3)
+        direction = -plane.normal + rng.normal(0.0, 0.6, 3)
+        velocity = rng.uniform(3.0, 40.0) * direction / np.linalg.norm(direction)
+        states[row] = np.r_[position, velocity]
+    return states
+
+
+@pytest.mark.parametrize("step", [1 / 60, 1 / 30, 0.007])
+def test_fast_forecast_equals_forecast_states(corner_shot, step: float) -> None:
+    from fmograph.smoother.forecast import forecast_states
+
+    scene = corner_shot[0].scene
+    smoother = OnlineSmoother(scene, 0.5)
+    fast = smoother._forecaster.forecast
+    covariance = np.diag([0.01, 0.02, 0.03, 0.5, 0.4, 0.3]) + 0.001
+    bounces = corners = 0
+    for state in _states_towards_planes(scene, 60, seed=3):
+        slow = forecast_states(fast.model, fast.surfaces, state, covariance, 1.0, 0.2, step, fast.options)
+        quick = fast(state, covariance, 1.0, 0.2, step)
+        np.testing.assert_array_equal(quick.t, slow.t)
+        np.testing.assert_array_equal(quick.state, slow.state)  # the same RK4 and bounce arithmetic
+        np.testing.assert_array_equal(quick.bounce_plane, slow.bounce_plane)
+        scale = np.abs(slow.covariance).max()
+        np.testing.assert_allclose(quick.covariance, slow.covariance, rtol=0, atol=1e-12 * scale)
+        bounces += int(np.any(slow.bounce_plane >= 0))
+        corners += int(np.sum(slow.bounce_plane >= 0) >= 2)
+    assert bounces >= 20 and corners >= 1  # the bounce branch and repeated bounces were exercised
+
+
+def test_rk4_transitions_are_the_rk4_maps_jacobians() -> None:
+    from factors.motion import BallisticModel
+    from fmograph.smoother.online_forecast import rk4_transitions
+
+    model = BallisticModel(gravity=np.array([0.0, 9.81, 0.0]), drag=0.0194)
+    rng = np.random.default_rng(0)
+    states = np.c_[rng.normal(0, 2, (7, 3)), rng.normal(0, 25, (7, 3))]
+    states[0, 3:] = 0.0  # at rest: the drag's derivative at |v| = 0
+    h = 1 / 60
+    expected = np.array([model.propagate_with_jacobians(s[None, :], h)[1][0] for s in states])
+    constants = (*model.gravity.tolist(), model.drag)
+    np.testing.assert_allclose(rk4_transitions(states[:, 3:], h, constants), expected, rtol=1e-13, atol=1e-15)
+
+
+def _linearised(factor, values) -> tuple[np.ndarray, np.ndarray]:
+    linear = factor.linearize(values)
+    return linear.getA(), linear.getb()
+
+
+def test_memoised_factors_linearise_as_the_adapters_and_follow_moved_values() -> None:
+    import gtsam
+
+    from factors import gtsam_adapters as adapters
+    from factors.bounce import ContactPlane
+    from fmograph.smoother import online_factors
+    from fmograph.smoother.setup import ballistic_model, pinhole_rig
+
+    scene = make_floor_scene()
+    model = ballistic_model(scene, SmootherOptions())
+    rig = pinhole_rig(scene)
+    plane = ContactPlane(normal=np.array([0.0, -1.0, 0.0]), offset=-1.2 + scene.ball.radius)
+    dt = 1 / 60
+    bounce_noise = gtsam.noiseModel.Gaussian.Covariance(model.Q(dt) + 0.01 * np.eye(6))
+    pixel_depth, sigmas = np.array([700.0, 380.0, 4.9]), np.array([1.5, 1.5, 0.05])
+    surface = gtsam.symbol("s", 0)
+    pairs = [
+        (online_factors.motion_factor(1, 2, model, dt), adapters.motion_factor(1, 2, model, dt)),
+        (
+            online_factors.bounce_factor(1, 2, surface, model, dt, plane, bounce_noise),
+            adapters.bounce_factor(1, 2, surface, model, dt, plane, bounce_noise),
+        ),
+        (
+            online_factors.camera_factor(2, rig, pixel_depth, sigmas),
+            adapters.pixel_depth_factor(2, rig, pixel_depth, sigmas),
+        ),
+        (
+            online_factors.camera_factor(2, rig, pixel_depth[:2], sigmas[:2]),
+            adapters.pixel_factor(2, rig, pixel_depth[:2], sigmas[:2]),
+        ),
+    ]
+    start = np.array([0.3, 1.0, 5.0, 2.0, 6.0, 1.0])  # reaches the floor within dt
+    for shift in (0.0, 0.0, 0.02, -0.05):  # repeats (memo hits), then moved values
+        values = gtsam.Values()
+        values.insert(1, start + shift)
+        values.insert(2, model.propagate(start, dt) + 2 * shift)
+        values.insert(surface, np.array([0.9, 0.1 + shift]))
+        for memoised, reference in pairs:
+            assert memoised.error(values) == pytest.approx(reference.error(values), rel=1e-12, abs=1e-12)
+            ours, theirs = _linearised(memoised, values), _linearised(reference, values)
+            for mine, expected in zip(ours, theirs, strict=True):
+                np.testing.assert_allclose(mine, expected, rtol=1e-12, atol=1e-12)

@@ -33,12 +33,12 @@ from typing import Literal
 
 import numpy as np
 
-from factors.motion import BallisticModel
 from fmograph.errors import InputError
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Scene, Track
 from fmograph.smoother.filter import NO_PLANE, Surfaces, initial_hypothesis, predict
-from fmograph.smoother.forecast import Forecast, forecast_states
+from fmograph.smoother.forecast import Forecast
 from fmograph.smoother.gating import CandidateInnovations, candidate_innovations, kalman_update
+from fmograph.smoother.online_forecast import FastForecaster
 from fmograph.smoother.online_window import (
     HistoryStep,
     Observation,
@@ -136,22 +136,15 @@ class Estimate:
 
 @dataclass(frozen=True)
 class _Forecaster:
-    model: BallisticModel
-    surfaces: Surfaces
-    options: SmootherOptions
+    """``forecast_states`` from an estimate, through the cheap path of :mod:`online_forecast`
+    (the same numbers: it is asked for every frame)."""
+
+    forecast: FastForecaster
     frame_period: float
 
     def __call__(self, start: StateEstimate, horizon: float, step: float | None) -> Forecast:
-        return forecast_states(
-            self.model,
-            self.surfaces,
-            start.state,
-            start.covariance,
-            start.t,
-            horizon,
-            self.frame_period if step is None else step,
-            self.options,
-        )
+        step = self.frame_period if step is None else step
+        return self.forecast(start.state, start.covariance, start.t, horizon, step)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -319,9 +312,15 @@ class OnlineSmoother:
         )
         window = max(self.lag, self.options.max_gap) + WINDOW_MARGIN_FRAMES * frame_period
         self.context = OnlineContext(model, pinhole_rig(scene), surfaces, self.options, window)
-        self._forecaster = _Forecaster(model, surfaces, self.options, frame_period)
+        self._forecaster = _Forecaster(FastForecaster(model, surfaces, self.options), frame_period)
         # As the batch filter: a new track replaces one that has not seen the ball for this long.
         self._switch_after = self.options.confirm_window * frame_period
+        # The background depth behind each detection serves the batch smoother's depth-bleed test
+        # only; without planes prepare_measurements skips it (a third of its time per frame).
+        self._measurement_scene = replace(scene, planes=())
+        self._no_measurements = prepare_measurements(
+            Detections.empty(), self._measurement_scene, self.options
+        )
         self._window: TrackWindow | None = None
         self._tentatives: list[_Tentative] = []
         self._track_count = 0
@@ -362,7 +361,7 @@ class OnlineSmoother:
         if len(candidates) and np.any(np.asarray(candidates.frame) != frame):
             raise ValueError(f"the candidates passed for frame {frame} belong to other frames")
         self._last = (frame, t)
-        meas = prepare_measurements(candidates, self.scene, self.options)
+        meas = self._measurements(candidates)
         count = len(meas)
         used = np.zeros(count, dtype=bool)
         gating = _Gating.untested(count)
@@ -420,6 +419,11 @@ class OnlineSmoother:
         return self._end_track()
 
     # --- internals -------------------------------------------------------------------------------
+
+    def _measurements(self, candidates: Detections) -> Measurements:
+        if not len(candidates):
+            return self._no_measurements
+        return prepare_measurements(candidates, self._measurement_scene, self.options)
 
     def _follow_track(self, window: TrackWindow, frame: int, t: float, meas: Measurements) -> _Gating:
         """Gate the candidates against the track's prediction; extend its window (unless it ends now)."""

@@ -2,8 +2,9 @@
 
 Variables: one state ``[p, v]`` per frame (key = frame number, timestamp = frame time) and one
 ``[restitution, friction]`` per plane the track bounces on (timestamp = its latest bounce).
-Factors: the GTSAM adapters of :mod:`factors` — a motion factor per interval, or a bounce factor
-where the filter's prediction meets a plane, and a pixel(+depth) factor per accepted detection.
+Factors: those of :mod:`factors.gtsam_adapters` (through :mod:`online_factors`, which memoises
+their linearisation) — a motion factor per interval, or a bounce factor where the filter's
+prediction meets a plane, and a pixel(+depth) factor per accepted detection.
 No robust kernels: candidates are gated before they enter (:mod:`fmograph.smoother.gating`).
 
 Bounce decisions are revised while they are young: after each update the last few intervals are
@@ -17,15 +18,17 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from math import sqrt
 
 import gtsam
 import numpy as np
 
 from factors.bounce import contact_time
-from factors.gtsam_adapters import bounce_factor, motion_factor, pixel_depth_factor, pixel_factor, state_prior
+from factors.gtsam_adapters import state_prior
 from factors.motion import BallisticModel
 from fmograph.model import BounceEvent
 from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise, first_contact, predict
+from fmograph.smoother.online_factors import bounce_factor, camera_factor, motion_factor
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import PinholeRig
 
@@ -38,6 +41,8 @@ ROOM_TOLERANCE = 0.3  # m; a missed bounce is re-decided long before the estimat
 MIN_CAMERA_DEPTH = 0.2  # m
 # Gauss–Newton passes when a window is built and when it is flushed (ISAM2 does one per update).
 EXTRA_ITERATIONS = 3
+RELINEARIZE_THRESHOLD = 1.2
+RELINEARIZE_SKIP = 1
 
 
 @dataclass(frozen=True)
@@ -104,26 +109,50 @@ class OnlineContext:
     window: float  # seconds of states the smoother keeps
     normals: np.ndarray = field(init=False, repr=False)
     offsets: np.ndarray = field(init=False, repr=False)
+    # The same planes, gravity and camera axis as plain floats: the tests below run every frame
+    # on one to three states, where numpy's cost per call is most of the time.
+    _planes: tuple[tuple[float, float, float, float], ...] = field(init=False, repr=False)
+    gravity_magnitude: float = field(init=False, repr=False)
+    _optical_axis: tuple[float, float, float, float, float, float] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "normals", self.surfaces.normals)
         object.__setattr__(self, "offsets", self.surfaces.offsets)
+        planes = tuple(
+            (*normal, offset)
+            for normal, offset in zip(self.normals.tolist(), self.offsets.tolist(), strict=True)
+        )
+        object.__setattr__(self, "_planes", planes)
+        object.__setattr__(self, "gravity_magnitude", float(np.linalg.norm(self.model.gravity)))
+        axis = self.rig.rotation[:, 2].tolist()  # p_cam_z = (p − t)·R[:, 2]
+        object.__setattr__(self, "_optical_axis", (*axis, *self.rig.translation.tolist()))
 
     def possible(self, x: np.ndarray) -> bool:
         """Whether a state can be the ball: inside the room (give or take) and in front of the camera."""
-        if self.surfaces.planes and np.any(self.normals @ x[:3] - self.offsets < -ROOM_TOLERANCE):
-            return False
-        return float(self.rig.to_camera(x[None, :3])[0, 2]) > MIN_CAMERA_DEPTH
+        px, py, pz = x[:3].tolist()
+        for nx, ny, nz, offset in self._planes:
+            if nx * px + ny * py + nz * pz - offset < -ROOM_TOLERANCE:
+                return False
+        ax, ay, az, tx, ty, tz = self._optical_axis
+        return ((px - tx) * ax + (py - ty) * ay) + (pz - tz) * az > MIN_CAMERA_DEPTH
 
     def near_plane(self, states: np.ndarray, dt: np.ndarray) -> np.ndarray:
         """(N,) whether each state might reach a plane within its dt (first_contact's reach test)."""
-        if not self.surfaces.planes:
-            return np.zeros(states.shape[0], dtype=bool)
-        distance = states[:, :3] @ self.normals.T - self.offsets
-        approach = states[:, 3:] @ self.normals.T
-        gravity = float(np.linalg.norm(self.model.gravity))
-        reach = np.abs(approach) * dt[:, None] + 0.5 * gravity * dt[:, None] ** 2 + 1e-3
-        return np.any(distance < reach, axis=1)
+        near = []
+        for (px, py, pz, vx, vy, vz), step in zip(states.tolist(), dt.tolist(), strict=True):
+            fall = 0.5 * self.gravity_magnitude * step * step + 1e-3
+            near.append(
+                any(
+                    nx * px + ny * py + nz * pz - offset < abs(nx * vx + ny * vy + nz * vz) * step + fall
+                    for nx, ny, nz, offset in self._planes
+                )
+            )
+        return np.array(near, dtype=bool)
+
+    def far_from_planes(self, x: np.ndarray, reach: float) -> bool:
+        """Whether the position of state x is more than ``reach`` from every plane."""
+        px, py, pz = x[:3].tolist()
+        return all(nx * px + ny * py + nz * pz - offset > reach for nx, ny, nz, offset in self._planes)
 
 
 @dataclass
@@ -165,6 +194,15 @@ class TrackWindow:
         params = gtsam.ISAM2Params()
         # Reuse the slots of marginalised factors: the factor list must not grow over a long rally.
         params.findUnusedFactorSlots = True
+        # Re-linearise a variable once its estimate has moved by more than RELINEARIZE_THRESHOLD
+        # (norm of its [m, m/s] delta), checked at every update.  GTSAM's default (0.1, every
+        # 10th update) re-linearised much of the window at once, a batch step of 2–3 ms, while
+        # the camera and motion factors barely change at a centimetre's scale.  bench_online's
+        # accuracy table was no worse anywhere from 0.5 to 1.5 (lagged ADE a little better; one
+        # filtered run, scenario 3 seed 1, swings between 19 and 32 cm with the exact value),
+        # 2.0 was worse; 1.0–1.2 were the fastest.
+        params.setRelinearizeThreshold(RELINEARIZE_THRESHOLD)
+        params.relinearizeSkip = RELINEARIZE_SKIP
         self._smoother = gtsam.IncrementalFixedLagSmoother(context.window, params)
         self._pending: deque[_Frame] = deque()
         self._early: list[StateEstimate] = []  # output before a jump in time marginalised them
@@ -397,10 +435,10 @@ class TrackWindow:
         if observation.depth_used:
             measured = np.array([observation.uv[0], observation.uv[1], observation.depth])
             sigmas = np.array([observation.pixel_sigma, observation.pixel_sigma, observation.depth_sigma])
-            batch.graph.add(pixel_depth_factor(frame, rig, measured, sigmas))
+            batch.graph.add(camera_factor(frame, rig, measured, sigmas))
         else:
             sigmas = np.array([observation.pixel_sigma, observation.pixel_sigma])
-            batch.graph.add(pixel_factor(frame, rig, np.asarray(observation.uv, dtype=float), sigmas))
+            batch.graph.add(camera_factor(frame, rig, np.asarray(observation.uv, dtype=float), sigmas))
 
     def _revise_bounces(self) -> None:
         """Re-decide the last few intervals from the smoothed states, as the batch schedule does.
@@ -470,12 +508,10 @@ class TrackWindow:
         if not context.surfaces.planes:
             return True
         x, _ = self.newest()
-        speed = float(np.linalg.norm(x[3:]))
-        reach = (
-            2.0 * (speed * span + 0.5 * float(np.linalg.norm(context.model.gravity)) * span**2)
-            + ROOM_TOLERANCE
-        )
-        return bool(np.all(context.normals @ x[:3] - context.offsets > reach))
+        vx, vy, vz = x[3:].tolist()
+        speed = sqrt(vx * vx + vy * vy + vz * vz)
+        reach = 2.0 * (speed * span + 0.5 * context.gravity_magnitude * span**2) + ROOM_TOLERANCE
+        return context.far_from_planes(x, reach)
 
     def _missed_contact(self, interval: _Interval, start: np.ndarray) -> int:
         """The plane the smoothed path from ``start`` meets within the interval, or one it is beyond."""

@@ -1,0 +1,181 @@
+"""The online smoother's per-frame forecast: :func:`forecast.forecast_states`' numbers, cheaply.
+
+``forecast_states`` runs the filter's ``predict`` once per step, and each of those carries the
+RK4 map's forward-mode tangent through the stages in Python floats (~30 µs a step, ~0.4 ms for
+a 0.2 s forecast at 60 fps), every frame.  Here the mean goes step by step without a tangent
+(the same plain-float RK4, so the same bits), and the Jacobians of all bounce-free steps are
+formed afterwards in one vectorised pass from their stage velocities: the same derivative of
+the same discrete map, only summed in another order (it agrees to rounding).  A step whose RK4
+nodes cross a plane goes through ``first_contact`` and, for a bounce, ``predict``'s bounce branch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from factors import _single
+from factors._batch import single_substep_count
+from factors.bounce import propagate_bounce_with_jacobians
+from factors.motion import BallisticModel
+from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise, first_contact
+from fmograph.smoother.forecast import Forecast
+from fmograph.smoother.options import SmootherOptions
+
+_IDENTITY3 = np.eye(3)
+
+
+@dataclass(frozen=True)
+class FastForecaster:
+    """Forecasts from one model and set of surfaces (what a stream's frames share)."""
+
+    model: BallisticModel
+    surfaces: Surfaces
+    options: SmootherOptions
+    _constants: tuple[float, float, float, float] = field(init=False, repr=False)
+    _normals: np.ndarray = field(init=False, repr=False)
+    _offsets: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        gravity = self.model.gravity.tolist()
+        object.__setattr__(self, "_constants", (*gravity, float(self.model.drag)))
+        object.__setattr__(
+            self, "_normals", np.array([p.normal for p in self.surfaces.planes]).reshape(-1, 3)
+        )
+        object.__setattr__(self, "_offsets", np.array([p.offset for p in self.surfaces.planes], dtype=float))
+
+    def __call__(
+        self, state: np.ndarray, covariance: np.ndarray, t0: float, horizon: float, step: float
+    ) -> Forecast:
+        """As ``forecast_states(model, surfaces, state, covariance, t0, horizon, step, options)``."""
+        steps = int(np.floor(horizon / step + 1e-9))
+        states = np.empty((steps, 6))
+        transitions = np.empty((steps, 6, 6))
+        noises = np.empty((steps, 6, 6))
+        planes = np.full(steps, NO_PLANE)
+        substeps = single_substep_count(step, self.model.max_step)
+        h = step / substeps
+        x = np.asarray(state, dtype=float).tolist()
+        plain: list[int] = []  # bounce-free steps, their Jacobians formed together afterwards
+        starts: list[list[float]] = []  # their RK4 substeps' start states
+        first = 0
+        while first < steps:
+            # Optimistically the rest of the horizon without a bounce; it holds up to the first step
+            # with a real contact (there the path changes, and the rest is computed again).
+            nodes = [x]
+            for _ in range((steps - first) * substeps):
+                nodes.append(_single.rk4(self._constants, nodes[-1], h))
+            bounce_step, plane = steps, NO_PLANE
+            for offset, crossed in self._crossing_steps(nodes, substeps):
+                # One plane crossed: contact_time finds its contact at that sign change, so it is
+                # first_contact's answer; at a corner first_contact decides which comes first.
+                start = nodes[offset * substeps]
+                plane = (
+                    crossed[0]
+                    if len(crossed) == 1
+                    else first_contact(self.model, self.surfaces, np.array(start), step)[0]
+                )
+                if plane != NO_PLANE:
+                    bounce_step = first + offset
+                    break
+            plain_steps = bounce_step - first
+            starts += nodes[: plain_steps * substeps]
+            plain += range(first, bounce_step)
+            if plain_steps:
+                states[first:bounce_step] = nodes[substeps : (plain_steps + 1) * substeps : substeps]
+            if bounce_step == steps:
+                break
+            start = np.array(nodes[plain_steps * substeps])
+            states[bounce_step], transitions[bounce_step], noises[bounce_step] = self._bounce_step(
+                start, step, plane
+            )
+            planes[bounce_step] = plane
+            x = states[bounce_step].tolist()
+            first = bounce_step + 1
+        if plain:
+            jacobians = rk4_transitions(np.array(starts)[:, 3:], h, self._constants)
+            transitions[plain] = _chain(jacobians.reshape(len(plain), substeps, 6, 6))
+            noises[plain] = self.model.Q(step)
+        covariances = np.empty((steps, 6, 6))
+        P = np.asarray(covariance, dtype=float)
+        for i in range(steps):
+            F = transitions[i]
+            P = F @ P @ F.T + noises[i]
+            covariances[i] = P
+        # predict symmetrises every step; once at the end agrees with it to rounding.
+        covariances = 0.5 * (covariances + covariances.transpose(0, 2, 1))
+        return Forecast(t=t0 + step * np.arange(1, steps + 1), state=states, covariance=covariances,
+                        bounce_plane=planes)  # fmt: skip
+
+    def _bounce_step(self, x: np.ndarray, dt: float, plane: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """predict's bounce branch: (state after dt, its Jacobian, the step's process noise)."""
+        surfaces, options = self.surfaces, self.options
+        x_new, F, F_e, F_mu, _ = propagate_bounce_with_jacobians(
+            self.model, x[None, :], np.array([dt]), surfaces.planes[plane],
+            surfaces.restitution[plane], surfaces.friction[plane],
+        )  # fmt: skip
+        Q = self.model.Q(dt).copy()
+        Q[3:, 3:] += bounce_noise(float(np.linalg.norm(x[3:])), options) * np.eye(3)
+        Q += options.restitution_sigma**2 * np.outer(F_e[0], F_e[0])
+        Q += options.friction_sigma**2 * np.outer(F_mu[0], F_mu[0])
+        return x_new[0], F[0], Q
+
+    def _crossing_steps(self, nodes: list[list[float]], substeps: int) -> list[tuple[int, list[int]]]:
+        """(step from 0, planes) for the steps whose RK4 nodes go from in front of a plane to
+        behind it, in order.
+
+        ``contact_time`` finds a contact only at such a sign change (its bracket), so a step
+        without one has no bounce.
+        """
+        if not self._offsets.size:
+            return []
+        distance = np.array(nodes)[:, :3] @ self._normals.T - self._offsets
+        crossing = (distance[:-1] >= 0.0) & (distance[1:] < 0.0)
+        planes_of: dict[int, set[int]] = {}
+        for node, plane in zip(*np.nonzero(crossing), strict=True):
+            planes_of.setdefault(int(node) // substeps, set()).add(int(plane))
+        return [(step, sorted(planes)) for step, planes in sorted(planes_of.items())]
+
+
+def rk4_transitions(
+    velocities: np.ndarray, h: float, constants: tuple[float, float, float, float]
+) -> np.ndarray:
+    """(N, 6, 6) Jacobians d x_next/d x of one RK4 step of size h from states with these (N, 3)
+    velocities, under a = g − k|v|v (``constants`` = g (3), k).  The rates depend on the velocity
+    alone, so d v_next/d p = 0 and d p_next/d p = I; with D = ∂a/∂v = −k(|v|I + v vᵀ/|v|) at
+    each stage point, the stage tangents are those of :func:`factors._single.rk4_tangent`."""
+    count = velocities.shape[0]
+    gravity, drag = np.array(constants[:3]), constants[3]
+    half = 0.5 * h
+    stages = np.empty((4, count, 3))  # the four stage velocities
+    stages[0] = velocities
+    speeds = np.empty((4, count, 1))
+    for index, scale in ((1, half), (2, half), (3, h)):
+        previous = stages[index - 1]
+        speeds[index - 1] = np.sqrt(np.einsum("ij,ij->i", previous, previous))[:, None]
+        stages[index] = velocities + scale * (gravity - drag * speeds[index - 1] * previous)
+    speeds[3] = np.sqrt(np.einsum("ij,ij->i", stages[3], stages[3]))[:, None]
+    unit = stages / np.where(speeds > 0, speeds, 1.0)
+    d1, d2, d3, d4 = (-drag * speeds[:, :, :, None]) * (_IDENTITY3 + unit[..., :, None] * unit[..., None, :])
+    d_r = _IDENTITY3 + half * d1  # d(stage-2 velocity)/d v0
+    d_a2 = d2 @ d_r
+    d_t = _IDENTITY3 + half * d_a2
+    d_a3 = d3 @ d_t
+    d_z = _IDENTITY3 + h * d_a3
+    d_a4 = d4 @ d_z
+    out = np.zeros((count, 6, 6))
+    out[:, :3, :3] = _IDENTITY3
+    out[:, :3, 3:] = (h / 6.0) * (_IDENTITY3 + 2.0 * d_r + 2.0 * d_t + d_z)
+    out[:, 3:, 3:] = _IDENTITY3 + (h / 6.0) * (d1 + 2.0 * d_a2 + 2.0 * d_a3 + d_a4)
+    return out
+
+
+def _chain(substep_transitions: np.ndarray) -> np.ndarray:
+    """(N, S, 6, 6) substep Jacobians → (N, 6, 6) step Jacobians (later substeps on the left)."""
+    if substep_transitions.shape[1] == 1:
+        return substep_transitions[:, 0]
+    out = substep_transitions[:, 0]
+    for index in range(1, substep_transitions.shape[1]):
+        out = substep_transitions[:, index] @ out
+    return out
