@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from factors.bounce import contact_time
+from factors.bounce import ContactPlane, contact_time
 from factors.measurement import pixel_depth_residual
 from fmograph.camera import centre_depth_from_surface, unproject
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Scene, Track
-from fmograph.smoother.filter import NO_PLANE, FilteredSegment, Surfaces, run_filter
+from fmograph.smoother.filter import NO_PLANE, FilteredSegment, Surfaces, predict, run_filter
 from fmograph.smoother.forecast import forecast_states
 from fmograph.smoother.gating import candidate_innovations
 from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, solve_segment
@@ -82,7 +83,12 @@ def smooth_batch(
     model = ballistic_model(scene, options)
     rig = pinhole_rig(scene)
     segments = run_filter(meas, model, rig, ctx.surfaces, options, scene.camera.fps)
-    segments = join_segments(segments, options.max_join_gap * scene.camera.fps)
+    segments = join_segments(
+        segments,
+        options.max_join_gap * scene.camera.fps,
+        lambda x, P, dt: predict(model, ctx.surfaces, x, P, dt, options),
+        ctx.surfaces.planes,
+    )
 
     n_rows = len(detections)
     accepted = np.zeros(n_rows, dtype=bool)
@@ -157,15 +163,31 @@ def smooth_batch(
     return replace(track, bounces=tuple(bounces), plane_restitution=restitution, verdicts=verdicts)
 
 
-def join_segments(segments: list[FilteredSegment], max_gap_frames: float) -> list[FilteredSegment]:
+GapPredictor = Callable[[np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray, int]]
+"""``(state, covariance, dt) -> (state, covariance, bounce plane)``: one step of the filter's model."""
+
+
+def join_segments(
+    segments: list[FilteredSegment],
+    max_gap_frames: float,
+    predict_step: GapPredictor | None = None,
+    planes: tuple[ContactPlane, ...] = (),
+) -> list[FilteredSegment]:
     """Join filter tracks that follow each other closely: the ball was hit in between.
 
     The filter loses the ball at a racquet hit and confirms it again a few frames later; one
     graph with a velocity-free interval in the gap explains both pieces (and the frames in the
     gap) better than two tracks.  Gap states start on the straight line between the pieces.
+    The filter also loses the ball at a hard bounce it predicted badly, so with ``predict_step``
+    the joined track also carries the other start (``bounce_fill``): each gap filled by the
+    earlier piece propagated through the bounce model, for the graph to compare.
     """
     if not segments:
         return []
+
+    def inside(position: np.ndarray) -> bool:
+        return all(float(position @ plane.normal) >= plane.offset for plane in planes)
+
     joined = [segments[0]]
     for nxt in segments[1:]:
         prev = joined[-1]
@@ -182,6 +204,9 @@ def join_segments(segments: list[FilteredSegment], max_gap_frames: float) -> lis
         )
         fill_cov = np.repeat(np.diag([1.0, 1.0, 1.0, 100.0, 100.0, 100.0])[None], fill.size, 0)
         first_interval = len(prev.frame) - 1
+        bounce_fill = None
+        if predict_step is not None:
+            bounce_fill = _bounce_filled(prev, nxt, fill, t_fill, predict_step, inside)
         joined[-1] = FilteredSegment(
             frame=np.concatenate([prev.frame, fill, nxt.frame]),
             t=np.concatenate([prev.t, t_fill, nxt.t]),
@@ -197,8 +222,40 @@ def join_segments(segments: list[FilteredSegment], max_gap_frames: float) -> lis
                 (first_interval, first_interval + gap - 1),
                 *((a + first_interval + gap, b + first_interval + gap) for a, b in nxt.junctions),
             ),
+            bounce_fill=bounce_fill,
         )
     return joined
+
+
+def _bounce_filled(
+    prev: FilteredSegment,
+    nxt: FilteredSegment,
+    fill: np.ndarray,
+    t_fill: np.ndarray,
+    predict_step: GapPredictor,
+    inside: Callable[[np.ndarray], bool],
+) -> tuple[np.ndarray, np.ndarray]:
+    states, planes = prev.bounce_fill if prev.bounce_fill is not None else (prev.state, prev.bounce_plane)
+    states, planes = states.copy(), planes.copy()
+    # A filter that missed the bounce carried its last states through the surface: propagate
+    # from the last state still inside the court.
+    start = len(prev.frame) - 1
+    while start > 0 and not inside(prev.state[start, :3]):
+        start -= 1
+    x, P, t = prev.state[start], prev.covariance[start], prev.t[start]
+    gap_t = np.concatenate([prev.t[start + 1 :], t_fill, nxt.t[:1]])
+    gap_states, gap_planes = np.empty((gap_t.size, 6)), np.full(gap_t.size, NO_PLANE)
+    for i, t_next in enumerate(gap_t):
+        x, P, gap_planes[i] = predict_step(x, P, float(t_next - t))
+        gap_states[i], t = x, t_next
+    next_states, next_planes = (nxt.state, nxt.bounce_plane) if nxt.bounce_fill is None else nxt.bounce_fill
+    redone = len(prev.frame) - start - 1  # the earlier piece's own states past the surface
+    states[start + 1 :], planes[start + 1 :] = gap_states[:redone], gap_planes[:redone]
+    gap_states, gap_planes = gap_states[redone:-1], gap_planes[redone:]
+    return (
+        np.concatenate([states, gap_states, next_states]),
+        np.concatenate([planes, gap_planes, next_planes[1:]]),
+    )
 
 
 @dataclass(frozen=True)
@@ -279,64 +336,27 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
     """Robust pass → racquet-hit search → hard χ² re-association on Gaussian solves."""
     options = ctx.options
     association = segment.association.copy()
-    states = segment.state.copy()
     kinds = np.zeros(len(segment.t) - 1, dtype=int)
-    # First pass: every candidate and depth the filter associated, Cauchy-weighted, so a wrong
-    # association or a bled depth cannot steer the track, and the misfit after an unmodelled hit
-    # stays visible (hard gating would silently drop those detections instead).
-    all_depth = np.zeros(association.shape, dtype=bool)
-    chosen = association >= 0
-    all_depth[chosen] = np.isfinite(ctx.meas.depth[association[chosen]])
     # The filter's bounce decisions seed the schedule (its interval k−1→k is ours k−1).
     filter_planes = segment.bounce_plane[1:].copy()
-    robust_problem = _problem(ctx, segment, association, all_depth, options.robust_scale)
     for first, last in segment.junctions:
         kinds[(first + last) // 2] = HIT
         filter_planes[first : last + 1] = NO_PLANE
-    # Several starts, because the graph is not convex (bounces switch, ranges along pixel rays
-    # trade against contacts): the filter's states with its bounces kept through the first
-    # solve, states from the measured depths (or from the box sizes), with and without the
-    # filter's bounces, and for depthless tracks the best scaled along the rays.  They are
-    # compared by a truncated χ² — the Gaussian cost with every outlier charged the gate — so
-    # the Cauchy scale does not decide which basin wins.
-    candidates = [
-        solve_segment(
-            robust_problem,
-            states,
-            kinds,
-            initial_planes=filter_planes,
-            keep_initial_planes=True,
-            with_covariance=False,
-        )
-    ]
-    start = _depth_initial_states(ctx, segment, association)
-    if start is None:
-        start = _size_initial_states(ctx, segment, association)
-    if start is not None:
-        for seed_planes in (filter_planes, None):
-            candidates.append(
-                solve_segment(
-                    robust_problem,
-                    start,
-                    kinds,
-                    initial_planes=seed_planes,
-                    keep_initial_planes=seed_planes is not None,
-                    with_covariance=False,
-                )
-            )
-    scores = [_truncated_cost(robust_problem, c) for c in candidates]
-    robust = candidates[int(np.argmin(scores))]
-    if np.sum(all_depth) < 5:
-        origin = np.asarray(ctx.scene.translation)
-        best = min(scores)
-        for scale in (0.6, 1.6):
-            scaled = robust.states.copy()
-            scaled[:, :3] = origin + scale * (scaled[:, :3] - origin)
-            scaled[:, 3:] *= scale
-            alternative = solve_segment(robust_problem, scaled, kinds, with_covariance=False)
-            score = _truncated_cost(robust_problem, alternative)
-            if score < best:
-                robust, best = alternative, score
+    robust, robust_problem, all_depth, _ = _robust_pass(
+        ctx, segment, association, segment.state.copy(), kinds, filter_planes
+    )
+    # A filter that followed a wrong range gated out the detections (and depths) that would have
+    # shown it.  The robust track takes most of them back; if it does, the robust pass is run
+    # again over them, from its own result and from their depths, kept if it explains them better.
+    second, *_ = _reassociate(ctx, segment, robust, association, all_depth)
+    if np.sum((second >= 0) & (association < 0)) >= MIN_REGAINED_DETECTIONS:
+        hits = np.where(robust.kinds == HIT, HIT, 0)
+        again = _robust_pass(ctx, segment, second, robust.states, hits, robust.planes, repair=False)
+        previous = _truncated_cost(again[1], robust) + _hit_penalty(again[1]) * np.sum(robust.kinds == HIT)
+        if again[3] < previous:
+            robust, robust_problem, all_depth, _ = again
+            association = second
+    kinds = np.where(robust.kinds == HIT, HIT, 0)
     if segment.junctions:
         kinds = _place_junction_hits(robust_problem, robust, segment.junctions)
         robust = solve_segment(
@@ -363,6 +383,137 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
         association, depth_used = new_association, new_depth
     _, _, index, distance2, reason = _reassociate(ctx, segment, solution, association, depth_used)
     return _SegmentResult(solution, association, depth_used, index, distance2, reason)
+
+
+HEAD_WINDOW_FRAMES = 40
+HEAD_ANCHORS = (10, 20, 30)
+
+
+def _repair_heads(
+    ctx: _Context, problem: SegmentProblem, segment: FilteredSegment, states: np.ndarray
+) -> np.ndarray:
+    """Replace the start of each filter piece by what its later, settled states imply, where
+    that explains the detections better.
+
+    A filter track starts tentative: its range comes from a guess until depth and motion pin
+    it down, and the first states can be metres off (under a confidently small covariance)
+    while the later ones are right.  The graph, started there, can settle in that wrong basin.
+    So each piece's head is also started from later states propagated backwards in time
+    (ballistic motion reversed: velocity negated, drag negated, bounces elastic), each start is
+    solved on the head's window alone, and the best by truncated χ² is spliced in.
+    """
+    states = states.copy()
+    starts = [0, *(last + 1 for _, last in segment.junctions)]
+    stops = [*(first for first, _ in segment.junctions), len(segment.t) - 1]
+    reversed_model = replace(ballistic_model(ctx.scene, ctx.options), drag=-ctx.scene.ball.drag_per_metre)
+    reversed_surfaces = replace(
+        ctx.surfaces,
+        restitution=np.ones_like(ctx.surfaces.restitution),
+        friction=np.zeros_like(ctx.surfaces.friction),
+    )
+    for start, stop in zip(starts, stops, strict=True):
+        end = min(stop, start + HEAD_WINDOW_FRAMES)
+        local = _window(problem, start, end)
+        if local is None:
+            continue
+        kinds = np.zeros(end - start, dtype=int)
+        trials = [states[start : end + 1]]
+        for offset in HEAD_ANCHORS:
+            anchor = start + offset
+            if anchor > end - 5:
+                break
+            trial = states[start : end + 1].copy()
+            x = states[anchor].copy()
+            x[3:] *= -1.0
+            for k in range(anchor - 1, start - 1, -1):
+                x, _, _ = predict(
+                    reversed_model,
+                    reversed_surfaces,
+                    x,
+                    np.eye(6),
+                    float(segment.t[k + 1] - segment.t[k]),
+                    ctx.options,
+                )
+                trial[k - start] = np.concatenate([x[:3], -x[3:]])
+            trials.append(trial)
+        if len(trials) == 1:
+            continue
+        solved = [solve_segment(local, trial, kinds, with_covariance=False) for trial in trials]
+        scores = [_truncated_cost(local, solution) for solution in solved]
+        best = int(np.argmin(scores))
+        if best > 0:
+            states[start : end + 1] = solved[best].states
+    return states
+
+
+MIN_REGAINED_DETECTIONS = 3
+
+
+def _hit_penalty(problem: SegmentProblem) -> float:
+    """A hit frees three velocity parameters: the BIC charge, as in the hit search."""
+    return 3.0 * np.log(max(int(problem.meas_state.size), 2))
+
+
+def _robust_pass(
+    ctx: _Context,
+    segment: FilteredSegment,
+    association: np.ndarray,
+    states: np.ndarray,
+    kinds: np.ndarray,
+    seed_planes: np.ndarray,
+    *,
+    repair: bool = True,
+) -> tuple[SegmentSolution, SegmentProblem, np.ndarray, float]:
+    """Every associated candidate and depth, Cauchy-weighted, solved from several starts.
+
+    Cauchy weights keep a wrong association or a bled depth from steering the track, and leave
+    the misfit after an unmodelled hit visible (hard gating would silently drop those
+    detections instead).  Several starts, because the graph is not convex (bounces switch,
+    ranges along pixel rays trade against contacts): the given states with their bounces kept
+    through the first solve, states from the measured depths (or from the box sizes), with and
+    without those bounces, the junctions read as missed bounces, and for depthless tracks the
+    best scaled along the rays.  They are compared by a truncated χ² — the Gaussian cost with
+    every outlier charged the gate — so the Cauchy scale does not decide which basin wins.
+    """
+    all_depth = np.zeros(association.shape, dtype=bool)
+    chosen = association >= 0
+    all_depth[chosen] = np.isfinite(ctx.meas.depth[association[chosen]])
+    problem = _problem(ctx, segment, association, all_depth, ctx.options.robust_scale)
+    if repair:
+        states = _repair_heads(ctx, problem, segment, states)
+    starts = [(states, kinds, seed_planes, True)]
+    depth_start = _depth_initial_states(ctx, segment, association)
+    if depth_start is None:
+        depth_start = _size_initial_states(ctx, segment, association)
+    if depth_start is not None:
+        starts += [(depth_start, kinds, seed_planes, True), (depth_start, kinds, None, False)]
+    if repair and segment.bounce_fill is not None:
+        # The other reading of each junction: a bounce the filter missed, no hit.
+        fill_states, fill_planes = segment.bounce_fill
+        starts.append((fill_states, np.zeros_like(kinds), fill_planes[1:], True))
+    candidates = [
+        solve_segment(
+            problem, x, k, initial_planes=planes, keep_initial_planes=keep, with_covariance=False
+        )
+        for x, k, planes, keep in starts
+    ]
+    penalty = _hit_penalty(problem)
+    scores = [_truncated_cost(problem, c) + penalty * np.sum(c.kinds == HIT) for c in candidates]
+    best = int(np.argmin(scores))
+    robust, score = candidates[best], scores[best]
+    if np.sum(all_depth) < 5:
+        origin = np.asarray(ctx.scene.translation)
+        for scale in (0.6, 1.6):
+            scaled = robust.states.copy()
+            scaled[:, :3] = origin + scale * (scaled[:, :3] - origin)
+            scaled[:, 3:] *= scale
+            hits = np.where(robust.kinds == HIT, HIT, 0)
+            alternative = solve_segment(problem, scaled, hits, with_covariance=False)
+            alternative_score = _truncated_cost(problem, alternative)
+            alternative_score += penalty * np.sum(alternative.kinds == HIT)
+            if alternative_score < score:
+                robust, score = alternative, alternative_score
+    return robust, problem, all_depth, score
 
 
 def _truncated_cost(problem: SegmentProblem, solution: SegmentSolution) -> float:

@@ -151,6 +151,10 @@ class FilteredSegment:
     bounce_plane: np.ndarray  # (K,) plane index entered in the interval ending at this frame, −1 none
     junctions: tuple[tuple[int, int], ...] = ()
     """Interval ranges [first, last] where two filter tracks were joined: a hit lies in each."""
+    bounce_fill: tuple[np.ndarray, np.ndarray] | None = None
+    """For joined tracks: (states, bounce_plane) with every gap filled by propagating the earlier
+    piece through the bounce model instead — the other explanation of a lost ball (a bounce
+    the filter missed rather than a hit)."""
 
 
 def initial_hypothesis(

@@ -29,7 +29,10 @@ from fmograph.smoother.options import SmootherOptions
 
 MOTION, BOUNCE, HIT = 0, 1, 2
 _TRACE = False
-MAX_REJECTIONS = 4
+MAX_REJECTIONS = 8
+MAX_POSITION_STEP = 3.0
+"""Metres: the largest position change one LM step may make (else the damping grows)."""
+SCHEDULE_COST_GROWTH = 1.5
 
 
 @dataclass(frozen=True)
@@ -629,6 +632,17 @@ def solve_segment(
             if damping > 1e8:
                 break
             continue
+        # A linearisation far from its validity (a contact switching, a pixel-only range): a
+        # Gauss–Newton step of tens of metres lands in another basin.  Shorten it (a re-solve
+        # with more damping costs little next to a linearisation).
+        while step.size and np.max(np.abs(step[:, :3])) > MAX_POSITION_STEP and damping < 1e8:
+            damping *= 10.0
+            try:
+                step, surface_step, drag_step = _solve_step(
+                    problem, lin, states, surface, drag, planes, kinds_now, damping
+                )
+            except RuntimeError:
+                break
         new_states = states + step
         new_surface = surface.copy()
         for plane, plane_step in surface_step.items():
@@ -650,12 +664,18 @@ def solve_segment(
             )
         new_lin = linearise(problem, new_states, new_kinds, new_planes, new_surface, new_drag)
         schedule_changed = not (np.array_equal(new_kinds, kinds_now) and np.array_equal(new_planes, planes))
+        if schedule_changed and new_lin.cost > SCHEDULE_COST_GROWTH * lin.cost:
+            # The new schedule does not fit this step yet: take the step under the old one.
+            new_kinds, new_planes, schedule_changed = kinds_now, planes, False
+            new_lin = linearise(problem, new_states, new_kinds, new_planes, new_surface, new_drag)
         if _TRACE:
             print(
                 f"it {iteration} K {K} cost {lin.cost:.4f} -> {new_lin.cost:.4f} damping {damping:.1e} "
                 f"changed {schedule_changed} step {np.max(np.abs(step)):.2e}"
             )
-        if new_lin.cost <= lin.cost or schedule_changed:
+        # A changed bounce schedule changes the cost function itself, so a higher cost may still
+        # be progress — but not a multiple of it, which is a step into another basin.
+        if new_lin.cost <= lin.cost or (schedule_changed and new_lin.cost <= SCHEDULE_COST_GROWTH * lin.cost):
             relative = (lin.cost - new_lin.cost) / max(lin.cost, 1e-12)
             step_size = float(np.max(np.abs(step))) if step.size else 0.0
             states, surface, drag, kinds_now, planes, lin = (
