@@ -349,7 +349,8 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
     # shown it.  The robust track takes most of them back; if it does, the robust pass is run
     # again over them, from its own result and from their depths, kept if it explains them better.
     second, *_ = _reassociate(ctx, segment, robust, association, all_depth)
-    if np.sum((second >= 0) & (association < 0)) >= MIN_REGAINED_DETECTIONS:
+    regained = np.sum((second >= 0) & (association < 0))
+    if regained >= MIN_REGAINED_DETECTIONS and not _consistent(robust_problem, robust):
         hits = np.where(robust.kinds == HIT, HIT, 0)
         again = _robust_pass(ctx, segment, second, robust.states, hits, robust.planes, repair=False)
         previous = _truncated_cost(again[1], robust) + _hit_penalty(again[1]) * np.sum(robust.kinds == HIT)
@@ -454,6 +455,16 @@ def _hit_penalty(problem: SegmentProblem) -> float:
     return 3.0 * np.log(max(int(problem.meas_state.size), 2))
 
 
+CONSISTENT_COST = 1.0
+"""A robust solution whose truncated χ² is at most this many times its measurement count is
+consistent with the noise model: the other starts are not tried."""
+
+
+def _consistent(problem: SegmentProblem, solution: SegmentSolution) -> bool:
+    expected = 2 * problem.meas_state.size + int(np.sum(problem.meas_has_depth))
+    return _truncated_cost(problem, solution) <= CONSISTENT_COST * expected
+
+
 def _robust_pass(
     ctx: _Context,
     segment: FilteredSegment,
@@ -491,16 +502,17 @@ def _robust_pass(
         # The other reading of each junction: a bounce the filter missed, no hit.
         fill_states, fill_planes = segment.bounce_fill
         starts.append((fill_states, np.zeros_like(kinds), fill_planes[1:], True))
-    candidates = [
-        solve_segment(
+    penalty = _hit_penalty(problem)
+    robust, score = None, np.inf
+    for x, k, planes, keep in starts:
+        candidate = solve_segment(
             problem, x, k, initial_planes=planes, keep_initial_planes=keep, with_covariance=False
         )
-        for x, k, planes, keep in starts
-    ]
-    penalty = _hit_penalty(problem)
-    scores = [_truncated_cost(problem, c) + penalty * np.sum(c.kinds == HIT) for c in candidates]
-    best = int(np.argmin(scores))
-    robust, score = candidates[best], scores[best]
+        candidate_score = _truncated_cost(problem, candidate) + penalty * np.sum(candidate.kinds == HIT)
+        if candidate_score < score:
+            robust, score = candidate, candidate_score
+        if _consistent(problem, robust):
+            break
     if np.sum(all_depth) < 5:
         origin = np.asarray(ctx.scene.translation)
         for scale in (0.6, 1.6):
@@ -755,6 +767,31 @@ def _quad(residual: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return np.einsum("ni,ni->n", residual, np.linalg.solve(cov, residual[..., None])[..., 0])
 
 
+JUNCTION_COARSE_TRIALS = 4
+
+
+def _best_hit_interval(
+    local: SegmentProblem, states: np.ndarray, kinds: np.ndarray, planes: np.ndarray, first: int, last: int
+) -> tuple[int, float]:
+    """The interval in [first, last] where one hit explains the window best, and its χ²: coarse
+    to fine, since the cost varies smoothly with the hit's place across a long gap."""
+    costs: dict[int, float] = {}
+
+    def cost(interval: int) -> float:
+        if interval not in costs:
+            trial_kinds, trial_planes = kinds.copy(), planes.copy()
+            trial_kinds[interval], trial_planes[interval] = HIT, NO_PLANE
+            costs[interval] = solve_segment(
+                local, states, trial_kinds, initial_planes=trial_planes, with_covariance=False
+            ).chi2
+        return costs[interval]
+
+    stride = max(1, (last - first + 1) // JUNCTION_COARSE_TRIALS)
+    coarse = min(range(first, last + 1, stride), key=cost)
+    fine = min(range(max(first, coarse - stride + 1), min(last, coarse + stride - 1) + 1), key=cost)
+    return fine, cost(fine)
+
+
 def _place_junction_hits(
     problem: SegmentProblem, solution: SegmentSolution, junctions: tuple[tuple[int, int], ...]
 ) -> np.ndarray:
@@ -766,30 +803,17 @@ def _place_junction_hits(
         kinds[first : last + 1] = np.where(kinds[first : last + 1] == HIT, 0, kinds[first : last + 1])
         a = max(0, first - HIT_WINDOW_FRAMES)
         b = min(kinds.size, last + HIT_WINDOW_FRAMES + 1)
-        local = _window(problem, a, b)
+        local = _window(problem, a, b, TRIAL_ITERATIONS)
         if local is None:
             continue
         planes = solution.planes[a:b].copy()
         base = solve_segment(
             local, solution.states[a : b + 1], kinds[a:b], initial_planes=planes, with_covariance=False
         )
-        best_cost, best_interval = base.chi2 - penalty, -1
-        for interval in range(first, last + 1):
-            trial_kinds = kinds[a:b].copy()
-            trial_kinds[interval - a] = HIT
-            trial_planes = planes.copy()
-            trial_planes[interval - a] = NO_PLANE
-            trial = solve_segment(
-                local,
-                solution.states[a : b + 1],
-                trial_kinds,
-                initial_planes=trial_planes,
-                with_covariance=False,
-            )
-            if trial.chi2 < best_cost:
-                best_cost, best_interval = trial.chi2, interval
-        if best_interval >= 0:
-            kinds[best_interval] = HIT
+        window_states = solution.states[a : b + 1]
+        interval, cost = _best_hit_interval(local, window_states, kinds[a:b], planes, first - a, last - a)
+        if cost < base.chi2 - penalty:
+            kinds[a + interval] = HIT
     return kinds
 
 
@@ -836,7 +860,7 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> np.ndarr
             continue
         a = max(0, peak - HIT_WINDOW_FRAMES)
         b = min(kinds.size, peak + HIT_WINDOW_FRAMES + 1)  # intervals a..b-1, states a..b
-        local = _window(problem, a, b)
+        local = _window(problem, a, b, TRIAL_ITERATIONS)
         if local is None:
             continue
         base = solve_segment(
@@ -868,12 +892,22 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> np.ndarr
     return kinds
 
 
-def _window(problem: SegmentProblem, a: int, b: int) -> SegmentProblem | None:
+TRIAL_ITERATIONS = 6
+"""LM iterations of a local hit trial: it starts next to its answer and is only compared."""
+
+
+def _window(
+    problem: SegmentProblem, a: int, b: int, max_iterations: int | None = None
+) -> SegmentProblem | None:
     keep = (problem.meas_state >= a) & (problem.meas_state <= b)
     if np.sum(keep) < 4:
         return None
+    options = problem.options
+    if max_iterations is not None:
+        options = replace(options, max_iterations=max_iterations)
     return replace(
         problem,
+        options=options,
         t=problem.t[a : b + 1],
         meas_state=problem.meas_state[keep] - a,
         meas_uvd=problem.meas_uvd[keep],
