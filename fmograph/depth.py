@@ -37,17 +37,27 @@ class StereoNoise:
     The quadratic term is the stereo disparity error (σ_z ≈ z²·σ_d / (f·B)); the
     defaults are a ZED 2i's at HD720 (f ≈ 530 px, B = 0.12 m, σ_d ≈ 0.16 px), the same
     as the simulator's sensor (:class:`fmograph.sim.sensor.DepthModel`).
-    ``independent_pixels`` is how many statistically independent depths a ball's
-    pixels hold: the matcher's window correlates neighbours, so averaging a
-    whole cluster does not shrink the stereo error by √n.
+    The matcher's window correlates neighbouring pixels, so averaging a cluster does
+    not shrink the stereo error by √n: ``correlation_px`` is the correlation's
+    (Gaussian) scale, one independent depth per 4π·correlation_px² pixels (≈ 28 px²
+    at 1.5 px, i.e. a ball under ~6 px across holds *one* independent depth, however
+    many of its pixels are valid), and ``independent_pixels`` caps the count for a
+    large ball (the matcher's errors are also correlated across the whole blob).
     """
 
     a: float = 0.003
     b: float = 0.0025
     independent_pixels: int = 4
+    correlation_px: float = 1.5
 
     def sigma(self, depth: np.ndarray) -> np.ndarray:
         return self.a + self.b * np.asarray(depth, float) ** 2
+
+    def independent_samples(self, valid_pixels: int) -> float:
+        """How many independent depth errors ``valid_pixels`` neighbouring pixels hold (≥ 1)."""
+        cell = 4.0 * np.pi * self.correlation_px**2
+        count = valid_pixels / cell if cell > 0 else float(valid_pixels)
+        return float(np.clip(count, 1.0, max(min(valid_pixels, self.independent_pixels), 1)))
 
 
 @dataclass(frozen=True)
@@ -242,7 +252,7 @@ def _sample_cluster(
         corrected = cluster[on_cap] - ball_radius * (1.0 - np.sqrt(1.0 - rho_squared[on_cap]))
         surface = float(np.median(corrected))
         spread = 1.4826 * float(np.median(np.abs(corrected - surface)))
-        n = corrected.size
-        stereo = float(noise.sigma(surface)) / np.sqrt(min(n, max(noise.independent_pixels, 1)))
-        return surface, max(stereo, spread / np.sqrt(n))
+        independent = noise.independent_samples(corrected.size)
+        stereo = float(noise.sigma(surface)) / np.sqrt(independent)
+        return surface, max(stereo, spread / np.sqrt(independent))
     return np.nan, np.nan

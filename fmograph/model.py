@@ -171,6 +171,8 @@ class Detections:
 
     ``u, v`` are the box centre in pixels, ``w, h`` its size, ``depth`` the
     measured z-depth of the ball's visible surface in metres (NaN when missing).
+    ``depth_sigma`` is the depth sensor's own 1-σ of each depth (m; NaN where it
+    gave none), or None when the source reports no per-detection σ at all.
     Frames with no row had no detection.
     """
 
@@ -182,15 +184,21 @@ class Detections:
     h: np.ndarray
     conf: np.ndarray
     depth: np.ndarray
+    depth_sigma: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "frame", _frozen_array(self.frame, dtype=np.int64))
         n = self.frame.shape[0]
-        for name in ("t", "u", "v", "w", "h", "conf", "depth"):
+        names = ("t", "u", "v", "w", "h", "conf", "depth")
+        if self.depth_sigma is not None:
+            names += ("depth_sigma",)
+        for name in names:
             column = _frozen_array(getattr(self, name))
             if column.shape != (n,):
                 raise ValueError(f"column {name} has {column.shape} rows, frame has {n}")
             object.__setattr__(self, name, column)
+        if self.depth_sigma is not None and np.any(self.depth_sigma[np.isfinite(self.depth_sigma)] < 0):
+            raise ValueError("depth_sigma must be non-negative (NaN where unknown)")
         if n > 1 and np.any(np.diff(self.frame) < 0):
             raise ValueError("detections must be sorted by frame")
 
@@ -212,6 +220,7 @@ class Detections:
             h=self.h[mask_or_index],
             conf=self.conf[mask_or_index],
             depth=self.depth[mask_or_index],
+            depth_sigma=None if self.depth_sigma is None else self.depth_sigma[mask_or_index],
         )
 
     @staticmethod
@@ -231,8 +240,9 @@ class Detections:
         h: np.ndarray | None = None,
         conf: np.ndarray | None = None,
         depth: np.ndarray | None = None,
+        depth_sigma: np.ndarray | None = None,
     ) -> Detections:
-        """Build detections with defaults: t = frame/fps, w = h = NaN, conf = 1, depth = NaN."""
+        """Build detections with defaults: t = frame/fps, w = h = NaN, conf = 1, depth = NaN, no depth σ."""
         frame = np.asarray(frame, dtype=np.int64)
         n = frame.shape[0]
         nan = np.full(n, np.nan)
@@ -245,6 +255,7 @@ class Detections:
             h=nan if h is None else h,
             conf=np.ones(n) if conf is None else conf,
             depth=nan if depth is None else depth,
+            depth_sigma=depth_sigma,
         )
 
 

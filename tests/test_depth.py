@@ -7,7 +7,7 @@ import pytest
 
 from fmograph.camera import apparent_radius_px, surface_depth
 from fmograph.depth import StereoNoise, sample_depth, valid_depth_mask
-from fmograph.model import Camera, Scene
+from fmograph.model import Camera, Detections, Scene
 
 RADIUS = 0.028575
 
@@ -187,3 +187,61 @@ def test_wall_showing_through_is_rejected_with_a_depth_background(scene: Scene) 
     assert depth[0] == pytest.approx(surface_depth(scene, centre[None])[0], abs=0.01)
     # A static depth image works as the background too.
     assert np.isnan(sample_depth(wall, u, v, w, h, scene, background=wall)[0][0])
+
+
+# --- the per-detection σ: how many independent depths a ball holds, and its way to the smoother ---
+
+
+def test_independent_samples_one_for_a_small_ball_capped_for_a_large_one() -> None:
+    noise = StereoNoise()
+    assert noise.independent_samples(3) == 1.0  # 3 correlated pixels are one stereo error
+    assert noise.independent_samples(20) == 1.0
+    assert 1.0 < noise.independent_samples(60) < noise.independent_pixels
+    assert noise.independent_samples(10_000) == noise.independent_pixels
+    assert StereoNoise(correlation_px=0.0).independent_samples(3) == 3.0
+
+
+def test_small_far_ball_reports_the_single_pixel_stereo_sigma(scene: Scene) -> None:
+    # A 57 mm ball at 8 m is ~3.6 px across: its few depth pixels share one correlated error,
+    # so the sample is no better than one pixel's σ(z) (not σ(z)/2, as √4 pixels would claim).
+    centre = np.array([0.0, 0.0, 8.0])
+    image = ray_cast_sphere(scene, centre, wall_depth=12.0)
+    u, v, w, h = ball_box(scene, centre)
+    depth, sigma = sample_depth(image, u, v, w, h, scene)
+    noise = StereoNoise()
+    assert depth[0] == pytest.approx(surface_depth(scene, centre[None])[0], abs=0.02)
+    assert sigma[0] == pytest.approx(float(noise.sigma(depth[0])), rel=1e-6)
+
+
+def test_sampled_sigma_travels_to_the_smoother_with_a_floor(scene: Scene) -> None:
+    from fmograph.detect.base import Candidate, DetectionBuilder, DetectionReport, Frame, attach_depth
+    from fmograph.smoother.options import SmootherOptions
+    from fmograph.smoother.setup import REPORTED_DEPTH_SIGMA_FLOOR, prepare_measurements
+
+    near, far = np.array([0.1, 0.0, 1.5]), np.array([-0.2, 0.0, 6.0])
+    image = np.minimum(ray_cast_sphere(scene, near, 9.0), ray_cast_sphere(scene, far, 9.0))
+    image[:12, :12] = np.nan  # a stereo hole
+    rgb = np.zeros((scene.camera.height, scene.camera.width, 3), dtype=np.uint8)
+    frame = Frame(0, 0.0, rgb, image)
+    candidates = [Candidate(*ball_box(scene, c), conf=0.9) for c in (near, far)]
+    candidates.append(Candidate(5.0, 5.0, 4.0, 4.0, conf=0.2))  # in the hole: no depth
+    builder = DetectionBuilder(DetectionReport())
+    builder.add(frame, attach_depth(candidates, frame, scene))
+    detections = builder.build()
+    assert detections.depth_sigma is not None
+    assert np.all(np.isfinite(detections.depth_sigma[:2])) and np.isnan(detections.depth_sigma[2])
+
+    options = SmootherOptions()
+    meas = prepare_measurements(detections, scene, options)
+    prior = options.depth_sigma_base + options.depth_sigma_per_m2 * detections.depth[:2] ** 2
+    # The sensor's σ where it is above the floor, the floor where the sensor claims less.
+    expected = np.maximum(detections.depth_sigma[:2], REPORTED_DEPTH_SIGMA_FLOOR * prior)
+    np.testing.assert_allclose(meas.depth_sigma[:2], expected)
+    assert np.any(meas.depth_sigma[:2] != prior)
+    assert np.isnan(meas.depth_sigma[2])
+    # A σ larger than the prior (a spread-out cluster) is taken as it is.
+    loose = Detections(**{**detections.__dict__, "depth_sigma": np.array([5.0, 5.0, np.nan])})
+    np.testing.assert_allclose(prepare_measurements(loose, scene, options).depth_sigma[:2], 5.0)
+    # Without a σ column the smoother's own σ(z) is used.
+    plain = Detections(**{**detections.__dict__, "depth_sigma": None})
+    np.testing.assert_allclose(prepare_measurements(plain, scene, options).depth_sigma[:2], prior)

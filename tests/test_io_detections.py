@@ -211,3 +211,63 @@ def test_write_annotated(tmp_path: Path) -> None:
     assert len(read_detections(path)) == 3
     with pytest.raises(ValueError):
         write_annotated(path, detections.subset(np.array([0, 1])), verdicts)
+
+
+# --- the optional per-detection depth σ ------------------------------------------------------
+
+
+def test_depth_sigma_round_trips_and_absent_column_gives_none(tmp_path: Path) -> None:
+    original = Detections(
+        frame=np.array([0, 1, 2]),
+        t=np.array([0.0, 1 / 60, 2 / 60]),
+        u=np.array([1.0, 2.0, 3.0]),
+        v=np.array([1.0, 2.0, 3.0]),
+        w=np.full(3, 8.0),
+        h=np.full(3, 8.0),
+        conf=np.ones(3),
+        depth=np.array([4.2, np.nan, 5.1]),
+        depth_sigma=np.array([0.061, np.nan, 0.0875]),
+    )
+    path = tmp_path / "with_sigma.csv"
+    write_detections(path, original)
+    assert path.read_text().splitlines()[0].endswith(",depth_sigma")
+    back = read_detections(path)
+    assert back.depth_sigma is not None
+    np.testing.assert_array_equal(back.depth_sigma, original.depth_sigma)
+
+    plain = tmp_path / "plain.csv"
+    write_detections(plain, Detections(**{**original.__dict__, "depth_sigma": None}))
+    assert "depth_sigma" not in plain.read_text().splitlines()[0]
+    assert read_detections(plain).depth_sigma is None
+
+
+def test_depth_sigma_of_a_missing_depth_is_dropped(tmp_path: Path) -> None:
+    text = "frame,u,v,depth,depth_sigma\n0,1,1,,0.2\n1,1,1,0,\n"
+    detections = read_detections(write(tmp_path, text), fps=60.0)
+    assert detections.depth_sigma is not None and np.all(np.isnan(detections.depth_sigma))
+
+
+@pytest.mark.parametrize(
+    ("cell", "message"),
+    [("-0.1", "non-negative"), ("inf", "non-negative"), ("abc", ""), ("", "positive σ"), ("0", "positive σ")],
+)
+def test_bad_depth_sigma_names_file_line_and_field(tmp_path: Path, cell: str, message: str) -> None:
+    path = write(tmp_path, f"frame,u,v,depth,depth_sigma\n0,1,1,4.0,0.1\n1,2,2,4.1,{cell}\n")
+    error = error_of(path)
+    assert error.line == 3 and error.field == "depth_sigma"
+    assert message in str(error)
+    assert "detections.csv" in str(error)
+
+
+def test_detections_carry_depth_sigma_through_subset_and_check_it() -> None:
+    detections = Detections.from_arrays(
+        np.array([0, 1, 2]), np.zeros(3), np.zeros(3), fps=60.0,
+        depth=np.array([1.0, 2.0, 3.0]), depth_sigma=np.array([0.1, 0.2, 0.3]),
+    )  # fmt: skip
+    assert detections.subset(np.array([False, True, True])).depth_sigma.tolist() == [0.2, 0.3]
+    assert detections.subset(np.array([2])).depth_sigma.tolist() == [0.3]
+    assert Detections.from_arrays(np.array([0]), np.zeros(1), np.zeros(1), fps=60.0).depth_sigma is None
+    with pytest.raises(ValueError, match="depth_sigma"):
+        Detections.from_arrays(np.array([0, 1]), np.zeros(2), np.zeros(2), fps=60.0, depth_sigma=np.ones(3))
+    with pytest.raises(ValueError, match="non-negative"):
+        Detections.from_arrays(np.array([0]), np.zeros(1), np.zeros(1), fps=60.0, depth_sigma=-np.ones(1))

@@ -15,6 +15,7 @@ from fmograph.sim.noise import (
     CLUTTER,
     DISTRACTOR,
     NoiseParams,
+    depth_missing_probability,
     depth_sigma,
     detection_probability,
     detections_from_truth,
@@ -155,3 +156,42 @@ def test_invalid_noise_parameters_are_refused() -> None:
         NoiseParams(depth_missing=1.5)
     with pytest.raises(ValueError):
         NoiseParams(blur_half_px=0.0)
+
+
+def test_rows_with_depth_report_the_sigma_of_the_depth_they_measured() -> None:
+    shot = make_scenario("2", 0)
+    assert detections_from_truth(shot, seed=1)[0].depth_sigma is None  # off by default
+    params = NoiseParams(report_depth_sigma=True, clutter_rate=0.5)
+    detections, labels = detections_from_truth(shot, params, seed=1)
+    assert detections.depth_sigma is not None
+    has = np.isfinite(detections.depth)
+    assert np.any(has & labels.is_true) and np.any(has & ~labels.is_true)
+    np.testing.assert_allclose(detections.depth_sigma[has], depth_sigma(params, detections.depth[has]))
+    assert np.all(np.isnan(detections.depth_sigma[~has]))
+    # Only the σ column is new: the depths themselves are those drawn without it.
+    plain, _ = detections_from_truth(shot, replace(params, report_depth_sigma=False), seed=1)
+    np.testing.assert_array_equal(plain.depth, detections.depth)
+
+
+def test_sensor_dropout_loses_small_and_blurred_balls_like_the_renderer() -> None:
+    params = NoiseParams(depth_dropout="sensor")
+    sensor = params.sensor
+    # (streak px, radius px): a sharp large ball, a blurred one, a streak past the cap, one too small.
+    streak, radius = np.array([0.0, 10.0, 400.0, 0.0]), np.array([5.0, 5.0, 5.0, 1.4])
+    probability = depth_missing_probability(params, streak, radius)
+    blurred = sensor.ball_dropout_base + sensor.ball_dropout_per_blur * 1.0
+    np.testing.assert_allclose(probability, [sensor.ball_dropout_base, blurred, sensor.ball_dropout_max, 1.0])
+    np.testing.assert_allclose(depth_missing_probability(NoiseParams(), streak, radius), 0.25)
+
+    shot = make_scenario("1", 0)
+    uniform, uniform_labels = detections_from_truth(shot, seed=3)
+    dropped, labels = detections_from_truth(shot, params, seed=3)
+    # Only depth changes: the same rows, fewer depths, none on a ball under the minimum diameter.
+    np.testing.assert_array_equal(dropped.u, uniform.u)
+    true_rows = labels.is_true
+    kept = np.sum(np.isfinite(dropped.depth[true_rows]))
+    assert kept < np.sum(np.isfinite(uniform.depth[uniform_labels.is_true]))
+    diameter = 2.0 * exposure_sweep(shot).radius_px[dropped.frame]
+    assert not np.any(np.isfinite(dropped.depth) & true_rows & (diameter < sensor.ball_min_diameter_px))
+    with pytest.raises(ValueError, match="depth_dropout"):
+        NoiseParams(depth_dropout="random")  # type: ignore[arg-type]

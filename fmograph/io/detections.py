@@ -2,14 +2,17 @@
 
 fmograph CSV (header required, columns in any order, extra columns ignored)::
 
-    frame,t,u,v,w,h,conf,depth
-    0,0.0,640.5,360.2,18.1,18.3,0.91,4.512
-    1,0.0166667,652.0,351.9,18.0,18.2,0.88,
+    frame,t,u,v,w,h,conf,depth,depth_sigma
+    0,0.0,640.5,360.2,18.1,18.3,0.91,4.512,0.061
+    1,0.0166667,652.0,351.9,18.0,18.2,0.88,,
 
 Only ``frame, u, v`` are required.  ``t`` defaults to ``frame / fps``; ``w, h`` to NaN;
 ``conf`` to 1; ``depth`` (metres, z-depth of the ball's visible surface) to missing.  An empty,
 NaN, ±inf or non-positive depth is read as missing (NaN): that is what depth cameras write
-when they have no depth.  Several rows may share a frame (several candidates); an exact
+when they have no depth.  ``depth_sigma`` (optional; metres) is the sensor's 1-σ of each depth:
+without the column ``Detections.depth_sigma`` is None and the smoother uses its own σ(z); with
+it, every row that has a depth needs a positive finite σ (rows without depth may leave it empty).
+Several rows may share a frame (several candidates); an exact
 duplicate row is an error, and so are frames out of order.
 
 MOTChallenge ``det.txt`` (no header; ``frame,id,left,top,width,height,conf[,x,y,z]``): the
@@ -35,6 +38,7 @@ from fmograph.io.csvtable import (
 from fmograph.model import Detections, DetectionVerdicts
 
 DETECTION_COLUMNS: tuple[str, ...] = ("frame", "t", "u", "v", "w", "h", "conf", "depth")
+OPTIONAL_COLUMNS: tuple[str, ...] = ("depth_sigma",)
 REQUIRED_COLUMNS: tuple[str, ...] = ("frame", "u", "v")
 MOT_COLUMNS: tuple[str, ...] = ("frame", "id", "left", "top", "width", "height", "conf", "x", "y", "z")
 MOT_MIN_FIELDS = 6  # frame, id and the box; conf and the 3D columns are often left out
@@ -96,6 +100,26 @@ def _depth(table: CsvTable) -> np.ndarray:
     return depth
 
 
+def _depth_sigma(table: CsvTable, depth: np.ndarray) -> np.ndarray | None:
+    """The optional per-row depth σ: None without the column; NaN on rows without depth."""
+    if not table.has("depth_sigma"):
+        return None
+    sigma = table.floats("depth_sigma", empty=np.nan)
+    with np.errstate(invalid="ignore"):
+        negative = np.flatnonzero((sigma < 0) | np.isinf(sigma))
+    if negative.size:
+        row = int(negative[0])
+        message = f"must be a non-negative finite σ in metres, got {sigma[row]!r}"
+        raise table.error(row, "depth_sigma", message)
+    has_depth = np.isfinite(depth)
+    unusable = np.flatnonzero(has_depth & ~(sigma > 0))
+    if unusable.size:
+        row = int(unusable[0])
+        raise table.error(row, "depth_sigma", "a row with a depth needs a positive σ (or drop the column)")
+    sigma[~has_depth] = np.nan  # a σ of a missing depth means nothing
+    return sigma
+
+
 def _check_order_and_duplicates(table: CsvTable, frame: np.ndarray, values: np.ndarray) -> None:
     """Frames must not decrease; two identical rows are a writer's bug, not two candidates."""
     backwards = np.flatnonzero(np.diff(frame) < 0)
@@ -131,10 +155,11 @@ def _from_fmograph_table(table: CsvTable, fps: float | None) -> Detections:
     h = table.floats("h", empty=np.nan) if table.has("h") else nan
     conf = table.floats("conf", empty=1.0) if table.has("conf") else np.ones(len(table))
     depth = _depth(table)
+    depth_sigma = _depth_sigma(table, depth)
     t = _times(table, frame, fps)
     _check_order_and_duplicates(table, frame, np.column_stack([t, u, v, w, h, conf, depth]))
     _check_times(table, frame, t)
-    return Detections(frame=frame, t=t, u=u, v=v, w=w, h=h, conf=conf, depth=depth)
+    return Detections(frame=frame, t=t, u=u, v=v, w=w, h=h, conf=conf, depth=depth, depth_sigma=depth_sigma)
 
 
 def _from_mot_table(table: CsvTable, fps: float | None) -> Detections:
@@ -191,11 +216,16 @@ def _with_column(table: CsvTable, column: str) -> CsvTable:
 
 
 def _detection_columns(detections: Detections) -> dict[str, np.ndarray]:
-    return {name: getattr(detections, name) for name in DETECTION_COLUMNS}
+    columns = {name: getattr(detections, name) for name in DETECTION_COLUMNS}
+    if detections.depth_sigma is not None:
+        columns["depth_sigma"] = detections.depth_sigma
+    return columns
 
 
 def write_detections(path: str | os.PathLike[str], detections: Detections) -> None:
-    """Write detections as fmograph CSV (missing depth and sizes as empty cells), atomically."""
+    """Write detections as fmograph CSV (missing depth, σ and sizes as empty cells), atomically.
+
+    The ``depth_sigma`` column is written only when the detections carry one."""
     write_csv_table(path, _detection_columns(detections))
 
 

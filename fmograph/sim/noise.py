@@ -16,10 +16,16 @@ Per frame, from the true flight (mid-exposure instant t_k = k/fps, exposure ``sh
 * **False positives.**  Clutter: Poisson(``clutter_rate``) boxes per frame anywhere in the image;
   distractors: Poisson(``distractor_rate``) per in-view frame within ``distractor_radius_px`` of
   the ball.  Their depth is the court surface at their pixel (plus noise), or missing.
-* **Depth.**  Of the true detections, ``depth_missing`` have none (NaN); of the rest, ``depth_bleed``
+* **Depth.**  Of the true detections, ``depth_missing`` have none (NaN) — with
+  ``depth_dropout="sensor"`` instead as many as the renderer's stereo sensor loses
+  (:class:`fmograph.sim.sensor.DepthModel`: every ball under ``ball_min_diameter_px``, else
+  ``ball_dropout_base + ball_dropout_per_blur · streak / diameter``, at most ``ball_dropout_max``),
+  so depth is rare at the far end of the court and on fast shots; of the rest, ``depth_bleed``
   report the court surface behind the ball along its ray (the stereo matcher "sees through" a
   few-pixel ball); the others ``camera.surface_depth`` of the true centre plus Gaussian noise with
-  σ_z = depth_sigma_a + depth_sigma_b·z².
+  σ_z = depth_sigma_a + depth_sigma_b·z².  With ``report_depth_sigma`` each row with a depth
+  reports that σ model evaluated at the depth it measured (``Detections.depth_sigma``), as a
+  sensor would: it cannot know that a bled depth is the wall.
 
 Labels per row say whether it is the true ball and whether its depth is a bleed outlier
 (``depth_outlier`` is only ever True on true-ball rows: a false positive is flagged by
@@ -29,6 +35,7 @@ Labels per row say whether it is the true ball and whether its depth is a bleed 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -36,9 +43,11 @@ from fmograph.camera import apparent_radius_px, project, surface_depth
 from fmograph.model import Detections, Scene
 from fmograph.sim.court import background_depth, depth_behind
 from fmograph.sim.scenarios import SimulatedShot
+from fmograph.sim.sensor import DepthModel
 
 BALL, CLUTTER, DISTRACTOR = "ball", "clutter", "distractor"
 _EXPOSURE_SAMPLES = 9
+DEPTH_DROPOUTS: tuple[str, ...] = ("uniform", "sensor")
 
 
 @dataclass(frozen=True)
@@ -66,8 +75,17 @@ class NoiseParams:
     depth_sigma_a: float = 0.01
     depth_sigma_b: float = 0.003
     false_depth_missing: float = 0.25
+    depth_dropout: Literal["uniform", "sensor"] = "uniform"
+    sensor: DepthModel = field(default_factory=DepthModel)
+    """The stereo sensor whose small-ball dropout ``depth_dropout="sensor"`` follows."""
+    report_depth_sigma: bool = False
+    """Fill ``Detections.depth_sigma`` (σ_z at each measured depth); False: leave it None, so the
+    smoother uses its own σ(z).  Off by default: with it ``bench/bench_batch.py --seeds 10`` trades
+    scenario 2's wrong-basin runs (median 10.2 → 6.5 cm) for ~1 cm worse medians in 1 and 3."""
 
     def __post_init__(self) -> None:
+        if self.depth_dropout not in DEPTH_DROPOUTS:
+            raise ValueError(f"depth_dropout must be one of {', '.join(DEPTH_DROPOUTS)}")
         for name in ("miss_rate", "full_occlusion", "depth_missing", "depth_bleed", "false_depth_missing"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must lie in [0, 1]")
@@ -97,6 +115,23 @@ def depth_sigma(params: NoiseParams, depth: np.ndarray) -> np.ndarray:
     """1-σ of the depth noise (m) at z-depth ``depth``."""
     depth = np.asarray(depth, dtype=float)
     return params.depth_sigma_a + params.depth_sigma_b * depth**2
+
+
+def depth_missing_probability(
+    params: NoiseParams, streak_px: np.ndarray, radius_px: np.ndarray
+) -> np.ndarray:
+    """Per frame, the probability that a true detection has no depth (see the module docstring)."""
+    streak_px, radius_px = np.broadcast_arrays(np.asarray(streak_px, float), np.asarray(radius_px, float))
+    if params.depth_dropout == "uniform":
+        return np.full(streak_px.shape, params.depth_missing)
+    sensor = params.sensor
+    diameter = 2.0 * radius_px
+    with np.errstate(invalid="ignore", divide="ignore"):
+        blur = streak_px / diameter
+        blurred = sensor.ball_dropout_base + sensor.ball_dropout_per_blur * blur
+        blurred = np.minimum(blurred, sensor.ball_dropout_max)
+        too_small = ~(diameter >= sensor.ball_min_diameter_px)  # NaN (out of view) counts as too small
+    return np.where(too_small, 1.0, blurred)
 
 
 def detection_probability(
@@ -202,8 +237,9 @@ def detections_from_truth(
 
     true_surface = surface_depth(scene, flight.position)
     behind = depth_behind(scene, flight.position)
-    missing = depth_kind_draw < params.depth_missing
-    bleed_threshold = params.depth_missing + (1.0 - params.depth_missing) * params.depth_bleed
+    missing_probability = depth_missing_probability(params, sweep.streak_px, sweep.radius_px)
+    missing = depth_kind_draw < missing_probability
+    bleed_threshold = missing_probability + (1.0 - missing_probability) * params.depth_bleed
     bleed = ~missing & (depth_kind_draw < bleed_threshold)
     clean_depth = true_surface + depth_sigma(params, true_surface) * depth_noise
     bleed_depth = behind + depth_sigma(params, behind) * depth_noise
@@ -250,6 +286,7 @@ def detections_from_truth(
     order = np.lexsort((rng.random(merged["frame"].size), merged["frame"]))
     merged = {name: values[order] for name, values in merged.items()}
     frame = merged["frame"].astype(np.int64)
+    measured = merged["depth"]
     detections = Detections(
         frame=frame,
         t=flight.t[frame],
@@ -258,7 +295,10 @@ def detections_from_truth(
         w=merged["w"],
         h=merged["h"],
         conf=merged["conf"],
-        depth=merged["depth"],
+        depth=measured,
+        depth_sigma=np.where(np.isfinite(measured), depth_sigma(params, measured), np.nan)
+        if params.report_depth_sigma
+        else None,
     )
     # frames_missed counts every in-view frame without a ball row (fully hidden ones included).
     counts = {

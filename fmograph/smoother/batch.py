@@ -345,18 +345,6 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
     robust, robust_problem, all_depth, _ = _robust_pass(
         ctx, segment, association, segment.state.copy(), kinds, filter_planes
     )
-    # A filter that followed a wrong range gated out the detections (and depths) that would have
-    # shown it.  The robust track takes most of them back; if it does, the robust pass is run
-    # again over them, from its own result and from their depths, kept if it explains them better.
-    second, *_ = _reassociate(ctx, segment, robust, association, all_depth)
-    regained = np.sum((second >= 0) & (association < 0))
-    if regained >= MIN_REGAINED_DETECTIONS and not _consistent(robust_problem, robust):
-        hits = np.where(robust.kinds == HIT, HIT, 0)
-        again = _robust_pass(ctx, segment, second, robust.states, hits, robust.planes, repair=False)
-        previous = _truncated_cost(again[1], robust) + _hit_penalty(again[1]) * np.sum(robust.kinds == HIT)
-        if again[3] < previous:
-            robust, robust_problem, all_depth, _ = again
-            association = second
     kinds = np.where(robust.kinds == HIT, HIT, 0)
     if segment.junctions:
         kinds = _place_junction_hits(robust_problem, robust, segment.junctions)
@@ -390,6 +378,53 @@ HEAD_WINDOW_FRAMES = 40
 HEAD_ANCHORS = (10, 20, 30)
 
 
+PROPAGATION_FRAMES = 90
+"""How far (frames) a start is carried from one state: beyond, spin and drag error dominate."""
+
+
+def _propagated(ctx: _Context, states: np.ndarray, t: np.ndarray, anchor: int) -> np.ndarray:
+    """``states`` replaced by the state at ``anchor`` (an index, −1 the last) propagated to every
+    other time through the motion and bounce model: forwards as the model runs, backwards by
+    running it time-reversed (velocity negated, drag negated, restitution 1/e and friction
+    undone), so the result is one physically consistent flight through that state."""
+    anchor = anchor % len(t)
+    model = ballistic_model(ctx.scene, ctx.options)
+    surfaces = ctx.surfaces
+    reversed_model = replace(model, drag=-model.drag)
+    restitution = np.maximum(surfaces.restitution, 0.05)
+    reversed_surfaces = replace(
+        surfaces,
+        restitution=1.0 / restitution,
+        friction=1.0 - 1.0 / np.maximum(1.0 - surfaces.friction, 0.05),
+    )
+    result = states.copy()
+    identity = np.eye(6)
+    max_speed = ctx.options.max_speed
+    x = states[anchor]
+    for k in range(anchor + 1, min(len(t), anchor + 1 + PROPAGATION_FRAMES)):
+        x, _, _ = predict(model, surfaces, x, identity, float(t[k] - t[k - 1]), ctx.options)
+        if not np.linalg.norm(x[3:]) < max_speed:
+            break
+        result[k] = x
+    x = states[anchor] * np.array([1, 1, 1, -1, -1, -1])
+    # Reversed drag speeds the ball up (it blows up in finite time): stop at the speed bound.
+    for k in range(anchor - 1, max(-1, anchor - 1 - PROPAGATION_FRAMES), -1):
+        x, _, _ = predict(reversed_model, reversed_surfaces, x, identity, float(t[k + 1] - t[k]), ctx.options)
+        if not np.linalg.norm(x[3:]) < max_speed:
+            break
+        result[k] = np.concatenate([x[:3], -x[3:]])
+    return result
+
+
+def _best_supported_state(ctx: _Context, association: np.ndarray, half_window: int = 6) -> int:
+    """The state with the most associated depths around it (the best-pinned range)."""
+    has_depth = np.zeros(association.shape, dtype=float)
+    chosen = association >= 0
+    has_depth[chosen] = np.isfinite(ctx.meas.depth[association[chosen]])
+    support = np.convolve(has_depth, np.ones(2 * half_window + 1), mode="same")
+    return int(np.argmax(support))
+
+
 def _repair_heads(
     ctx: _Context, problem: SegmentProblem, segment: FilteredSegment, states: np.ndarray
 ) -> np.ndarray:
@@ -406,12 +441,6 @@ def _repair_heads(
     states = states.copy()
     starts = [0, *(last + 1 for _, last in segment.junctions)]
     stops = [*(first for first, _ in segment.junctions), len(segment.t) - 1]
-    reversed_model = replace(ballistic_model(ctx.scene, ctx.options), drag=-ctx.scene.ball.drag_per_metre)
-    reversed_surfaces = replace(
-        ctx.surfaces,
-        restitution=np.ones_like(ctx.surfaces.restitution),
-        friction=np.zeros_like(ctx.surfaces.friction),
-    )
     for start, stop in zip(starts, stops, strict=True):
         end = min(stop, start + HEAD_WINDOW_FRAMES)
         local = _window(problem, start, end)
@@ -423,20 +452,8 @@ def _repair_heads(
             anchor = start + offset
             if anchor > end - 5:
                 break
-            trial = states[start : end + 1].copy()
-            x = states[anchor].copy()
-            x[3:] *= -1.0
-            for k in range(anchor - 1, start - 1, -1):
-                x, _, _ = predict(
-                    reversed_model,
-                    reversed_surfaces,
-                    x,
-                    np.eye(6),
-                    float(segment.t[k + 1] - segment.t[k]),
-                    ctx.options,
-                )
-                trial[k - start] = np.concatenate([x[:3], -x[3:]])
-            trials.append(trial)
+            trials.append(_propagated(ctx, states[start : anchor + 1], segment.t[start : anchor + 1], -1))
+            trials[-1] = np.concatenate([trials[-1], states[anchor + 1 : end + 1]])
         if len(trials) == 1:
             continue
         solved = [solve_segment(local, trial, kinds, with_covariance=False) for trial in trials]
@@ -445,9 +462,6 @@ def _repair_heads(
         if best > 0:
             states[start : end + 1] = solved[best].states
     return states
-
-
-MIN_REGAINED_DETECTIONS = 3
 
 
 def _hit_penalty(problem: SegmentProblem) -> float:
@@ -472,8 +486,6 @@ def _robust_pass(
     states: np.ndarray,
     kinds: np.ndarray,
     seed_planes: np.ndarray,
-    *,
-    repair: bool = True,
 ) -> tuple[SegmentSolution, SegmentProblem, np.ndarray, float]:
     """Every associated candidate and depth, Cauchy-weighted, solved from several starts.
 
@@ -490,15 +502,19 @@ def _robust_pass(
     chosen = association >= 0
     all_depth[chosen] = np.isfinite(ctx.meas.depth[association[chosen]])
     problem = _problem(ctx, segment, association, all_depth, ctx.options.robust_scale)
-    if repair:
-        states = _repair_heads(ctx, problem, segment, states)
+    states = _repair_heads(ctx, problem, segment, states)
     starts = [(states, kinds, seed_planes, True)]
     depth_start = _depth_initial_states(ctx, segment, association)
     if depth_start is None:
         depth_start = _size_initial_states(ctx, segment, association)
     if depth_start is not None:
         starts += [(depth_start, kinds, seed_planes, True), (depth_start, kinds, None, False)]
-    if repair and segment.bounce_fill is not None:
+    # One flight through the best-pinned state: when the filter's range was wrong where depth
+    # was missing, physics carries the range from where it was measured (across a junction too,
+    # which may hide a missed bounce rather than a hit).
+    anchor = _best_supported_state(ctx, association)
+    starts.append((_propagated(ctx, states, segment.t, anchor), np.zeros_like(kinds), None, False))
+    if segment.bounce_fill is not None:
         # The other reading of each junction: a bounce the filter missed, no hit.
         fill_states, fill_planes = segment.bounce_fill
         starts.append((fill_states, np.zeros_like(kinds), fill_planes[1:], True))

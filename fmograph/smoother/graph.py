@@ -30,6 +30,9 @@ from fmograph.smoother.options import SmootherOptions
 MOTION, BOUNCE, HIT = 0, 1, 2
 _TRACE = False
 MAX_REJECTIONS = 8
+INITIAL_DAMPING = 1e-4
+"""LM's first damping, relative to the mean diagonal of JᵀJ (whitened motion factors make that
+diagonal ~1e5 at 60 fps, so an absolute λ would start orders of magnitude too small)."""
 MAX_POSITION_STEP = 3.0
 """Metres: the largest position change one LM step may make (else the damping grows)."""
 SCHEDULE_COST_GROWTH = 1.5
@@ -528,6 +531,12 @@ def _chain_ordering(K: int, extra: int) -> gtsam.Ordering:
 # ---------------------------------------------------------------------------------------------
 
 
+def _mean_information(lin: _Linearised, K: int) -> float:
+    """The mean diagonal entry of JᵀJ over the state variables: the scale LM damping is relative to."""
+    total = sum(float(np.sum(blocks**2)) for blocks in (lin.unary_A, lin.pair_A_i, lin.pair_A_j, lin.bound_A))
+    return max(total / (6.0 * K), 1e-12)
+
+
 def schedule_bounces(
     model: BallisticModel,
     surfaces: Surfaces,
@@ -616,7 +625,7 @@ def solve_segment(
         kinds_now = base_kinds
         planes = np.full(K - 1, NO_PLANE) if initial_planes is None else np.array(initial_planes, copy=True)
     lin = linearise(problem, states, kinds_now, planes, surface, drag)
-    damping = 1e-4
+    damping = INITIAL_DAMPING * _mean_information(lin, K)
     converged = False
     iteration = 0
     rejections = 0

@@ -81,13 +81,37 @@ class Measurements:
         )
 
 
+REPORTED_DEPTH_SIGMA_FLOOR = 0.5
+"""A sensor-reported depth σ is used down to this fraction of the options' σ(z), never below.
+
+The reported σ comes from a handful of pixels (a 57 mm ball at range covers 3–20 depth
+pixels, and the stereo matcher correlates neighbours), so it is itself a noisy estimate: a
+cluster that happens to agree with itself reports a σ far smaller than the depth's real error
+(which also holds the matcher's bias on a small, blurred target).  Trusting such a σ would let
+one lucky sample pull the track.  Half the conservative prior σ(z) still lets a good sensor
+tighten depth by 2×, while a *larger* reported σ (a spread-out cluster) is always taken."""
+
+
+def measurement_depth_sigma(
+    detections: Detections, depth: np.ndarray, options: SmootherOptions
+) -> np.ndarray:
+    """Per-row depth σ: the options' σ(z), or the detections' own σ where given, floored (above)."""
+    prior = options.depth_sigma_base + options.depth_sigma_per_m2 * depth**2
+    if detections.depth_sigma is None:
+        return prior
+    reported = np.asarray(detections.depth_sigma, dtype=float)
+    with np.errstate(invalid="ignore"):
+        usable = np.isfinite(reported) & (reported > 0)
+    return np.where(usable, np.fmax(reported, REPORTED_DEPTH_SIGMA_FLOOR * prior), prior)
+
+
 def prepare_measurements(detections: Detections, scene: Scene, options: SmootherOptions) -> Measurements:
     u, v = undistort_pixels(scene.camera, detections.u, detections.v)
     box = np.fmax(detections.w, detections.h)
     box = np.where(np.isfinite(box), box, 0.0)
     pixel_sigma = np.hypot(options.pixel_sigma, options.pixel_sigma_per_box_px * box)
     depth = np.where(detections.has_depth, detections.depth, np.nan)
-    depth_sigma = options.depth_sigma_base + options.depth_sigma_per_m2 * depth**2
+    depth_sigma = measurement_depth_sigma(detections, depth, options)
     return Measurements(
         row=np.arange(len(detections)),
         frame=np.asarray(detections.frame),
