@@ -416,6 +416,22 @@ def _propagated(ctx: _Context, states: np.ndarray, t: np.ndarray, anchor: int) -
     return result
 
 
+SETTLE_FRAMES = 5
+"""States into a filter piece before its state is taken as settled (the first are tentative)."""
+
+
+def _back_filled(ctx: _Context, segment: FilteredSegment, states: np.ndarray) -> np.ndarray:
+    states = states.copy()
+    piece_start = 0
+    ends = [*(first for first, _ in segment.junctions[1:]), len(segment.t) - 1]
+    for (_, last), end in zip(segment.junctions, ends, strict=True):
+        anchor = min(last + 1 + SETTLE_FRAMES, end)
+        lo = max(piece_start, anchor - PROPAGATION_FRAMES)
+        states[lo : anchor + 1] = _propagated(ctx, states[lo : anchor + 1], segment.t[lo : anchor + 1], -1)
+        piece_start = last + 1
+    return states
+
+
 def _best_supported_state(ctx: _Context, association: np.ndarray, half_window: int = 6) -> int:
     """The state with the most associated depths around it (the best-pinned range)."""
     has_depth = np.zeros(association.shape, dtype=float)
@@ -509,6 +525,10 @@ def _robust_pass(
         depth_start = _size_initial_states(ctx, segment, association)
     if depth_start is not None:
         starts += [(depth_start, kinds, seed_planes, True), (depth_start, kinds, None, False)]
+    if segment.junctions:
+        # Each junction read the other way round: the later piece's settled states carried
+        # back through the gap, as a bounce the filter missed, into the piece before it.
+        starts.append((_back_filled(ctx, segment, states), np.zeros_like(kinds), None, False))
     # One flight through the best-pinned state: when the filter's range was wrong where depth
     # was missing, physics carries the range from where it was measured (across a junction too,
     # which may hide a missed bounce rather than a hit).

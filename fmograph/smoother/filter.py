@@ -276,12 +276,22 @@ def run_filter(
             if h.hits_in_last(options.confirm_window) >= options.confirm_hits
             and np.linalg.norm(h.x[3:]) <= options.max_speed
         ]
-        if confirmed and (track is None or t - track.last_hit_time >= switch_after):
+        best = (
+            max(confirmed, key=lambda h: (h.hits_in_last(options.confirm_window), -np.trace(h.P[:3, :3])))
+            if confirmed
+            else None
+        )
+        # The tentative takes over when the track has lost the ball for a while, or when it
+        # explains more of the recent frames than the track does (a track kept alive by a
+        # stray association now and then is not healthy).
+        if best is not None and (
+            track is None
+            or t - track.last_hit_time >= switch_after
+            or best.hits_in_last(options.confirm_window) > track.hits_in_last(options.confirm_window)
+        ):
             if track is not None:
                 segments.append(_finish(track))
-            track = max(
-                confirmed, key=lambda h: (h.hits_in_last(options.confirm_window), -np.trace(h.P[:3, :3]))
-            )
+            track = best
             _trim_leading_misses(track)
             tentatives = []
             continue
