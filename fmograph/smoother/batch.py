@@ -345,19 +345,15 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
     robust, robust_problem, all_depth, _ = _robust_pass(
         ctx, segment, association, segment.state.copy(), kinds, filter_planes
     )
-    kinds = np.where(robust.kinds == HIT, HIT, 0)
     if segment.junctions:
-        kinds = _place_junction_hits(robust_problem, robust, segment.junctions)
-        robust = solve_segment(
-            robust_problem, robust.states, kinds, initial_planes=robust.planes, with_covariance=False
+        robust = _with_hits(
+            robust_problem, robust, _place_junction_hits(robust_problem, robust, segment.junctions)
         )
     if search_hits:
-        kinds = _search_hits(robust_problem, robust)
-        if np.any(kinds == HIT):
-            planes = np.where(kinds == HIT, NO_PLANE, robust.planes)
-            robust = solve_segment(
-                robust_problem, robust.states, kinds, initial_planes=planes, with_covariance=False
-            )
+        plan = _search_hits(robust_problem, robust)
+        if np.any(plan.kinds == HIT):
+            robust = _with_hits(robust_problem, robust, plan)
+    kinds = np.where(robust.kinds == HIT, HIT, 0)
     planes, states = robust.planes, robust.states
     association, depth_used, *_ = _reassociate(ctx, segment, robust, association, all_depth)
     association, depth_used = _verify_ends(ctx, segment, association, depth_used, robust)
@@ -478,6 +474,20 @@ def _repair_heads(
         if best > 0:
             states[start : end + 1] = solved[best].states
     return states
+
+
+def _with_hits(problem: SegmentProblem, solution: SegmentSolution, plan: _HitPlan) -> SegmentSolution:
+    """The whole track re-solved from ``plan`` (its hits and spliced windows), if that explains
+    it better than ``solution`` once each hit is charged its BIC penalty (the local tests found
+    the hits; this keeps a re-solve that lands elsewhere from replacing a better track)."""
+    trial = solve_segment(
+        problem, plan.states, plan.kinds, initial_planes=plan.planes, keep_initial_planes=True,
+        with_covariance=False,
+    )
+    penalty = _hit_penalty(problem)
+    before = _truncated_cost(problem, solution) + penalty * np.sum(solution.kinds == HIT)
+    after = _truncated_cost(problem, trial) + penalty * np.sum(trial.kinds == HIT)
+    return trial if after <= before else solution
 
 
 def _hit_penalty(problem: SegmentProblem) -> float:
@@ -808,32 +818,53 @@ JUNCTION_COARSE_TRIALS = 4
 
 def _best_hit_interval(
     local: SegmentProblem, states: np.ndarray, kinds: np.ndarray, planes: np.ndarray, first: int, last: int
-) -> tuple[int, float]:
-    """The interval in [first, last] where one hit explains the window best, and its χ²: coarse
-    to fine, since the cost varies smoothly with the hit's place across a long gap."""
-    costs: dict[int, float] = {}
+) -> tuple[int, SegmentSolution]:
+    """The interval in [first, last] where one hit explains the window best, and that window's
+    solution: coarse to fine, since the cost varies smoothly with the hit's place across a gap."""
+    solved: dict[int, SegmentSolution] = {}
 
     def cost(interval: int) -> float:
-        if interval not in costs:
+        if interval not in solved:
             trial_kinds, trial_planes = kinds.copy(), planes.copy()
             trial_kinds[interval], trial_planes[interval] = HIT, NO_PLANE
-            costs[interval] = solve_segment(
+            solved[interval] = solve_segment(
                 local, states, trial_kinds, initial_planes=trial_planes, with_covariance=False
-            ).chi2
-        return costs[interval]
+            )
+        return solved[interval].chi2
 
     stride = max(1, (last - first + 1) // JUNCTION_COARSE_TRIALS)
     coarse = min(range(first, last + 1, stride), key=cost)
     fine = min(range(max(first, coarse - stride + 1), min(last, coarse + stride - 1) + 1), key=cost)
-    return fine, cost(fine)
+    return fine, solved[fine]
+
+
+@dataclass
+class _HitPlan:
+    """Hits decided by local window solves, with those windows' solutions spliced into the track
+    (a whole-track re-solve from the old states would start far from the new optimum)."""
+
+    kinds: np.ndarray
+    states: np.ndarray
+    planes: np.ndarray
+
+    @classmethod
+    def start(cls, solution: SegmentSolution) -> _HitPlan:
+        return cls(solution.kinds.copy(), solution.states.copy(), solution.planes.copy())
+
+    def splice(self, a: int, window: SegmentSolution) -> None:
+        self.states[a : a + window.states.shape[0]] = window.states
+        self.planes[a : a + window.planes.shape[0]] = window.planes
+        hits = np.flatnonzero(window.kinds == HIT) + a
+        self.kinds[hits], self.planes[hits] = HIT, NO_PLANE
 
 
 def _place_junction_hits(
     problem: SegmentProblem, solution: SegmentSolution, junctions: tuple[tuple[int, int], ...]
-) -> np.ndarray:
+) -> _HitPlan:
     """Move each junction's hit to the interval of the gap that explains the data best
     (local window solves); drop it where no hit beats the BIC penalty."""
-    kinds = solution.kinds.copy()
+    plan = _HitPlan.start(solution)
+    kinds = plan.kinds
     penalty = 3.0 * np.log(max(int(problem.meas_state.size), 2))
     for first, last in junctions:
         kinds[first : last + 1] = np.where(kinds[first : last + 1] == HIT, 0, kinds[first : last + 1])
@@ -842,15 +873,12 @@ def _place_junction_hits(
         local = _window(problem, a, b, TRIAL_ITERATIONS)
         if local is None:
             continue
-        planes = solution.planes[a:b].copy()
-        base = solve_segment(
-            local, solution.states[a : b + 1], kinds[a:b], initial_planes=planes, with_covariance=False
-        )
-        window_states = solution.states[a : b + 1]
-        interval, cost = _best_hit_interval(local, window_states, kinds[a:b], planes, first - a, last - a)
-        if cost < base.chi2 - penalty:
-            kinds[a + interval] = HIT
-    return kinds
+        planes = plan.planes[a:b].copy()
+        window_states = plan.states[a : b + 1].copy()
+        base = solve_segment(local, window_states, kinds[a:b], initial_planes=planes, with_covariance=False)
+        _, best = _best_hit_interval(local, window_states, kinds[a:b], planes, first - a, last - a)
+        plan.splice(a, best if best.chi2 < base.chi2 - penalty else base)
+    return plan
 
 
 def _hit_candidates(problem: SegmentProblem, solution: SegmentSolution) -> list[int]:
@@ -878,13 +906,14 @@ def _hit_candidates(problem: SegmentProblem, solution: SegmentSolution) -> list[
     return [i for i in ordered if not (i in seen or seen.add(i)) and 0 <= i < chi2_interval.size]
 
 
-def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> np.ndarray:
+def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan:
     """Insert velocity-free intervals where the data demand it (BIC on the local cost drop).
 
     Each candidate is tested on a local window around it (with a hit at it or a neighbour),
     and accepted when the drop in cost beats the BIC penalty of 3 extra velocity parameters.
     """
-    kinds = solution.kinds.copy()
+    plan = _HitPlan.start(solution)
+    kinds = plan.kinds
     kinds[kinds == BOUNCE] = 0
     measurement_count = max(int(problem.meas_state.size), 2)
     penalty = 3.0 * np.log(measurement_count)
@@ -900,13 +929,9 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> np.ndarr
         if local is None:
             continue
         base = solve_segment(
-            local,
-            solution.states[a : b + 1],
-            kinds[a:b],
-            initial_planes=solution.planes[a:b],
-            with_covariance=False,
+            local, plan.states[a : b + 1], kinds[a:b], initial_planes=plan.planes[a:b], with_covariance=False
         )
-        best_gain, best_interval = 0.0, -1
+        best: SegmentSolution | None = None
         for interval in range(peak - 2, peak + 2):
             if interval < a or interval >= b or kinds[interval] == HIT:
                 continue
@@ -917,15 +942,15 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> np.ndarr
             trial = solve_segment(
                 local, base.states, trial_kinds, initial_planes=trial_planes, with_covariance=False
             )
-            gain = base.chi2 - trial.chi2
-            if gain > best_gain:
-                best_gain, best_interval = gain, interval
-        if best_interval >= 0 and best_gain > penalty:
-            kinds[best_interval] = HIT
-            blocked[max(0, best_interval - 3) : best_interval + 4] = True
+            if best is None or trial.chi2 < best.chi2:
+                best = trial
+        if best is not None and base.chi2 - best.chi2 > penalty:
+            interval = int(np.flatnonzero((best.kinds == HIT) & (kinds[a:b] != HIT))[0]) + a
+            plan.splice(a, best)
+            blocked[max(0, interval - 3) : interval + 4] = True
         else:
             blocked[peak] = True
-    return kinds
+    return plan
 
 
 TRIAL_ITERATIONS = 6
