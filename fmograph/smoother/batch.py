@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from factors.bounce import contact_time
+from factors.bounce import ContactPlane, contact_time
 from factors.measurement import pixel_depth_residual
 from fmograph.camera import centre_depth_from_surface, unproject
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Scene, Track
-from fmograph.smoother.filter import NO_PLANE, FilteredSegment, Surfaces, run_filter
+from fmograph.smoother.filter import NO_PLANE, FilteredSegment, Surfaces, predict, run_filter
 from fmograph.smoother.forecast import forecast_states
 from fmograph.smoother.gating import candidate_innovations
 from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, solve_segment
@@ -82,7 +83,12 @@ def smooth_batch(
     model = ballistic_model(scene, options)
     rig = pinhole_rig(scene)
     segments = run_filter(meas, model, rig, ctx.surfaces, options, scene.camera.fps)
-    segments = join_segments(segments, options.max_join_gap * scene.camera.fps)
+    segments = join_segments(
+        segments,
+        options.max_join_gap * scene.camera.fps,
+        lambda x, P, dt: predict(model, ctx.surfaces, x, P, dt, options),
+        ctx.surfaces.planes,
+    )
 
     n_rows = len(detections)
     accepted = np.zeros(n_rows, dtype=bool)
@@ -157,15 +163,31 @@ def smooth_batch(
     return replace(track, bounces=tuple(bounces), plane_restitution=restitution, verdicts=verdicts)
 
 
-def join_segments(segments: list[FilteredSegment], max_gap_frames: float) -> list[FilteredSegment]:
+GapPredictor = Callable[[np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray, int]]
+"""``(state, covariance, dt) -> (state, covariance, bounce plane)``: one step of the filter's model."""
+
+
+def join_segments(
+    segments: list[FilteredSegment],
+    max_gap_frames: float,
+    predict_step: GapPredictor | None = None,
+    planes: tuple[ContactPlane, ...] = (),
+) -> list[FilteredSegment]:
     """Join filter tracks that follow each other closely: the ball was hit in between.
 
     The filter loses the ball at a racquet hit and confirms it again a few frames later; one
     graph with a velocity-free interval in the gap explains both pieces (and the frames in the
     gap) better than two tracks.  Gap states start on the straight line between the pieces.
+    The filter also loses the ball at a hard bounce it predicted badly, so with ``predict_step``
+    the joined track also carries the other start (``bounce_fill``): each gap filled by the
+    earlier piece propagated through the bounce model, for the graph to compare.
     """
     if not segments:
         return []
+
+    def inside(position: np.ndarray) -> bool:
+        return all(float(position @ plane.normal) >= plane.offset for plane in planes)
+
     joined = [segments[0]]
     for nxt in segments[1:]:
         prev = joined[-1]
@@ -182,6 +204,9 @@ def join_segments(segments: list[FilteredSegment], max_gap_frames: float) -> lis
         )
         fill_cov = np.repeat(np.diag([1.0, 1.0, 1.0, 100.0, 100.0, 100.0])[None], fill.size, 0)
         first_interval = len(prev.frame) - 1
+        bounce_fill = None
+        if predict_step is not None:
+            bounce_fill = _bounce_filled(prev, nxt, fill, t_fill, predict_step, inside)
         joined[-1] = FilteredSegment(
             frame=np.concatenate([prev.frame, fill, nxt.frame]),
             t=np.concatenate([prev.t, t_fill, nxt.t]),
@@ -197,8 +222,40 @@ def join_segments(segments: list[FilteredSegment], max_gap_frames: float) -> lis
                 (first_interval, first_interval + gap - 1),
                 *((a + first_interval + gap, b + first_interval + gap) for a, b in nxt.junctions),
             ),
+            bounce_fill=bounce_fill,
         )
     return joined
+
+
+def _bounce_filled(
+    prev: FilteredSegment,
+    nxt: FilteredSegment,
+    fill: np.ndarray,
+    t_fill: np.ndarray,
+    predict_step: GapPredictor,
+    inside: Callable[[np.ndarray], bool],
+) -> tuple[np.ndarray, np.ndarray]:
+    states, planes = prev.bounce_fill if prev.bounce_fill is not None else (prev.state, prev.bounce_plane)
+    states, planes = states.copy(), planes.copy()
+    # A filter that missed the bounce carried its last states through the surface: propagate
+    # from the last state still inside the court.
+    start = len(prev.frame) - 1
+    while start > 0 and not inside(prev.state[start, :3]):
+        start -= 1
+    x, P, t = prev.state[start], prev.covariance[start], prev.t[start]
+    gap_t = np.concatenate([prev.t[start + 1 :], t_fill, nxt.t[:1]])
+    gap_states, gap_planes = np.empty((gap_t.size, 6)), np.full(gap_t.size, NO_PLANE)
+    for i, t_next in enumerate(gap_t):
+        x, P, gap_planes[i] = predict_step(x, P, float(t_next - t))
+        gap_states[i], t = x, t_next
+    next_states, next_planes = (nxt.state, nxt.bounce_plane) if nxt.bounce_fill is None else nxt.bounce_fill
+    redone = len(prev.frame) - start - 1  # the earlier piece's own states past the surface
+    states[start + 1 :], planes[start + 1 :] = gap_states[:redone], gap_planes[:redone]
+    gap_states, gap_planes = gap_states[redone:-1], gap_planes[redone:]
+    return (
+        np.concatenate([states, gap_states, next_states]),
+        np.concatenate([planes, gap_planes, next_planes[1:]]),
+    )
 
 
 @dataclass(frozen=True)
@@ -279,76 +336,24 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
     """Robust pass → racquet-hit search → hard χ² re-association on Gaussian solves."""
     options = ctx.options
     association = segment.association.copy()
-    states = segment.state.copy()
     kinds = np.zeros(len(segment.t) - 1, dtype=int)
-    # First pass: every candidate and depth the filter associated, Cauchy-weighted, so a wrong
-    # association or a bled depth cannot steer the track, and the misfit after an unmodelled hit
-    # stays visible (hard gating would silently drop those detections instead).
-    all_depth = np.zeros(association.shape, dtype=bool)
-    chosen = association >= 0
-    all_depth[chosen] = np.isfinite(ctx.meas.depth[association[chosen]])
     # The filter's bounce decisions seed the schedule (its interval k−1→k is ours k−1).
     filter_planes = segment.bounce_plane[1:].copy()
-    robust_problem = _problem(ctx, segment, association, all_depth, options.robust_scale)
     for first, last in segment.junctions:
         kinds[(first + last) // 2] = HIT
         filter_planes[first : last + 1] = NO_PLANE
-    # Several starts, because the graph is not convex (bounces switch, ranges along pixel rays
-    # trade against contacts): the filter's states with its bounces kept through the first
-    # solve, states from the measured depths (or from the box sizes), with and without the
-    # filter's bounces, and for depthless tracks the best scaled along the rays.  They are
-    # compared by a truncated χ² — the Gaussian cost with every outlier charged the gate — so
-    # the Cauchy scale does not decide which basin wins.
-    candidates = [
-        solve_segment(
-            robust_problem,
-            states,
-            kinds,
-            initial_planes=filter_planes,
-            keep_initial_planes=True,
-            with_covariance=False,
-        )
-    ]
-    start = _depth_initial_states(ctx, segment, association)
-    if start is None:
-        start = _size_initial_states(ctx, segment, association)
-    if start is not None:
-        for seed_planes in (filter_planes, None):
-            candidates.append(
-                solve_segment(
-                    robust_problem,
-                    start,
-                    kinds,
-                    initial_planes=seed_planes,
-                    keep_initial_planes=seed_planes is not None,
-                    with_covariance=False,
-                )
-            )
-    scores = [_truncated_cost(robust_problem, c) for c in candidates]
-    robust = candidates[int(np.argmin(scores))]
-    if np.sum(all_depth) < 5:
-        origin = np.asarray(ctx.scene.translation)
-        best = min(scores)
-        for scale in (0.6, 1.6):
-            scaled = robust.states.copy()
-            scaled[:, :3] = origin + scale * (scaled[:, :3] - origin)
-            scaled[:, 3:] *= scale
-            alternative = solve_segment(robust_problem, scaled, kinds, with_covariance=False)
-            score = _truncated_cost(robust_problem, alternative)
-            if score < best:
-                robust, best = alternative, score
+    robust, robust_problem, all_depth, _ = _robust_pass(
+        ctx, segment, association, segment.state.copy(), kinds, filter_planes
+    )
     if segment.junctions:
-        kinds = _place_junction_hits(robust_problem, robust, segment.junctions)
-        robust = solve_segment(
-            robust_problem, robust.states, kinds, initial_planes=robust.planes, with_covariance=False
+        robust = _with_hits(
+            robust_problem, robust, _place_junction_hits(robust_problem, robust, segment.junctions)
         )
     if search_hits:
-        kinds = _search_hits(robust_problem, robust)
-        if np.any(kinds == HIT):
-            planes = np.where(kinds == HIT, NO_PLANE, robust.planes)
-            robust = solve_segment(
-                robust_problem, robust.states, kinds, initial_planes=planes, with_covariance=False
-            )
+        plan = _search_hits(robust_problem, robust)
+        if np.any(plan.kinds == HIT):
+            robust = _with_hits(robust_problem, robust, plan)
+    kinds = np.where(robust.kinds == HIT, HIT, 0)
     planes, states = robust.planes, robust.states
     association, depth_used, *_ = _reassociate(ctx, segment, robust, association, all_depth)
     association, depth_used = _verify_ends(ctx, segment, association, depth_used, robust)
@@ -363,6 +368,210 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
         association, depth_used = new_association, new_depth
     _, _, index, distance2, reason = _reassociate(ctx, segment, solution, association, depth_used)
     return _SegmentResult(solution, association, depth_used, index, distance2, reason)
+
+
+HEAD_WINDOW_FRAMES = 40
+HEAD_ANCHORS = (10, 20, 30)
+
+
+PROPAGATION_FRAMES = 90
+"""How far (frames) a start is carried from one state: beyond, spin and drag error dominate."""
+
+
+def _propagated(ctx: _Context, states: np.ndarray, t: np.ndarray, anchor: int) -> np.ndarray:
+    """``states`` replaced by the state at ``anchor`` (an index, −1 the last) propagated to every
+    other time through the motion and bounce model: forwards as the model runs, backwards by
+    running it time-reversed (velocity negated, drag negated, restitution 1/e and friction
+    undone), so the result is one physically consistent flight through that state."""
+    anchor = anchor % len(t)
+    model = ballistic_model(ctx.scene, ctx.options)
+    surfaces = ctx.surfaces
+    reversed_model = replace(model, drag=-model.drag)
+    restitution = np.maximum(surfaces.restitution, 0.05)
+    reversed_surfaces = replace(
+        surfaces,
+        restitution=1.0 / restitution,
+        friction=1.0 - 1.0 / np.maximum(1.0 - surfaces.friction, 0.05),
+    )
+    result = states.copy()
+    identity = np.eye(6)
+    max_speed = ctx.options.max_speed
+    x = states[anchor]
+    for k in range(anchor + 1, min(len(t), anchor + 1 + PROPAGATION_FRAMES)):
+        x, _, _ = predict(model, surfaces, x, identity, float(t[k] - t[k - 1]), ctx.options)
+        if not np.linalg.norm(x[3:]) < max_speed:
+            break
+        result[k] = x
+    x = states[anchor] * np.array([1, 1, 1, -1, -1, -1])
+    # Reversed drag speeds the ball up (it blows up in finite time): stop at the speed bound.
+    for k in range(anchor - 1, max(-1, anchor - 1 - PROPAGATION_FRAMES), -1):
+        x, _, _ = predict(reversed_model, reversed_surfaces, x, identity, float(t[k + 1] - t[k]), ctx.options)
+        if not np.linalg.norm(x[3:]) < max_speed:
+            break
+        result[k] = np.concatenate([x[:3], -x[3:]])
+    return result
+
+
+SETTLE_FRAMES = 5
+"""States into a filter piece before its state is taken as settled (the first are tentative)."""
+
+
+def _back_filled(ctx: _Context, segment: FilteredSegment, states: np.ndarray) -> np.ndarray:
+    states = states.copy()
+    piece_start = 0
+    ends = [*(first for first, _ in segment.junctions[1:]), len(segment.t) - 1]
+    for (_, last), end in zip(segment.junctions, ends, strict=True):
+        anchor = min(last + 1 + SETTLE_FRAMES, end)
+        lo = max(piece_start, anchor - PROPAGATION_FRAMES)
+        states[lo : anchor + 1] = _propagated(ctx, states[lo : anchor + 1], segment.t[lo : anchor + 1], -1)
+        piece_start = last + 1
+    return states
+
+
+def _best_supported_state(ctx: _Context, association: np.ndarray, half_window: int = 6) -> int:
+    """The state with the most associated depths around it (the best-pinned range)."""
+    has_depth = np.zeros(association.shape, dtype=float)
+    chosen = association >= 0
+    has_depth[chosen] = np.isfinite(ctx.meas.depth[association[chosen]])
+    support = np.convolve(has_depth, np.ones(2 * half_window + 1), mode="same")
+    return int(np.argmax(support))
+
+
+def _repair_heads(
+    ctx: _Context, problem: SegmentProblem, segment: FilteredSegment, states: np.ndarray
+) -> np.ndarray:
+    """Replace the start of each filter piece by what its later, settled states imply, where
+    that explains the detections better.
+
+    A filter track starts tentative: its range comes from a guess until depth and motion pin
+    it down, and the first states can be metres off (under a confidently small covariance)
+    while the later ones are right.  The graph, started there, can settle in that wrong basin.
+    So each piece's head is also started from later states propagated backwards in time
+    (ballistic motion reversed: velocity negated, drag negated, bounces elastic), each start is
+    solved on the head's window alone, and the best by truncated χ² is spliced in.
+    """
+    states = states.copy()
+    starts = [0, *(last + 1 for _, last in segment.junctions)]
+    stops = [*(first for first, _ in segment.junctions), len(segment.t) - 1]
+    for start, stop in zip(starts, stops, strict=True):
+        end = min(stop, start + HEAD_WINDOW_FRAMES)
+        local = _window(problem, start, end)
+        if local is None:
+            continue
+        kinds = np.zeros(end - start, dtype=int)
+        trials = [states[start : end + 1]]
+        for offset in HEAD_ANCHORS:
+            anchor = start + offset
+            if anchor > end - 5:
+                break
+            trials.append(_propagated(ctx, states[start : anchor + 1], segment.t[start : anchor + 1], -1))
+            trials[-1] = np.concatenate([trials[-1], states[anchor + 1 : end + 1]])
+        if len(trials) == 1:
+            continue
+        solved = [solve_segment(local, trial, kinds, with_covariance=False) for trial in trials]
+        scores = [_truncated_cost(local, solution) for solution in solved]
+        best = int(np.argmin(scores))
+        if best > 0:
+            states[start : end + 1] = solved[best].states
+    return states
+
+
+def _with_hits(problem: SegmentProblem, solution: SegmentSolution, plan: _HitPlan) -> SegmentSolution:
+    """The whole track re-solved from ``plan`` (its hits and spliced windows), if that explains
+    it better than ``solution`` once each hit is charged its BIC penalty (the local tests found
+    the hits; this keeps a re-solve that lands elsewhere from replacing a better track)."""
+    trial = solve_segment(
+        problem, plan.states, plan.kinds, initial_planes=plan.planes, keep_initial_planes=True,
+        with_covariance=False,
+    )
+    penalty = _hit_penalty(problem)
+    before = _truncated_cost(problem, solution) + penalty * np.sum(solution.kinds == HIT)
+    after = _truncated_cost(problem, trial) + penalty * np.sum(trial.kinds == HIT)
+    return trial if after <= before else solution
+
+
+def _hit_penalty(problem: SegmentProblem) -> float:
+    """A hit frees three velocity parameters: the BIC charge, as in the hit search."""
+    return 3.0 * np.log(max(int(problem.meas_state.size), 2))
+
+
+CONSISTENT_COST = 1.0
+"""A robust solution whose truncated χ² is at most this many times its measurement count is
+consistent with the noise model: the other starts are not tried."""
+
+
+def _consistent(problem: SegmentProblem, solution: SegmentSolution) -> bool:
+    expected = 2 * problem.meas_state.size + int(np.sum(problem.meas_has_depth))
+    return _truncated_cost(problem, solution) <= CONSISTENT_COST * expected
+
+
+def _robust_pass(
+    ctx: _Context,
+    segment: FilteredSegment,
+    association: np.ndarray,
+    states: np.ndarray,
+    kinds: np.ndarray,
+    seed_planes: np.ndarray,
+) -> tuple[SegmentSolution, SegmentProblem, np.ndarray, float]:
+    """Every associated candidate and depth, Cauchy-weighted, solved from several starts.
+
+    Cauchy weights keep a wrong association or a bled depth from steering the track, and leave
+    the misfit after an unmodelled hit visible (hard gating would silently drop those
+    detections instead).  Several starts, because the graph is not convex (bounces switch,
+    ranges along pixel rays trade against contacts): the given states with their bounces kept
+    through the first solve, states from the measured depths (or from the box sizes), with and
+    without those bounces, the junctions read as missed bounces, and for depthless tracks the
+    best scaled along the rays.  They are compared by a truncated χ² — the Gaussian cost with
+    every outlier charged the gate — so the Cauchy scale does not decide which basin wins.
+    """
+    all_depth = np.zeros(association.shape, dtype=bool)
+    chosen = association >= 0
+    all_depth[chosen] = np.isfinite(ctx.meas.depth[association[chosen]])
+    problem = _problem(ctx, segment, association, all_depth, ctx.options.robust_scale)
+    states = _repair_heads(ctx, problem, segment, states)
+    starts = [(states, kinds, seed_planes, True)]
+    depth_start = _depth_initial_states(ctx, segment, association)
+    if depth_start is None:
+        depth_start = _size_initial_states(ctx, segment, association)
+    if depth_start is not None:
+        starts += [(depth_start, kinds, seed_planes, True), (depth_start, kinds, None, False)]
+    if segment.junctions:
+        # Each junction read the other way round: the later piece's settled states carried
+        # back through the gap, as a bounce the filter missed, into the piece before it.
+        starts.append((_back_filled(ctx, segment, states), np.zeros_like(kinds), None, False))
+    # One flight through the best-pinned state: when the filter's range was wrong where depth
+    # was missing, physics carries the range from where it was measured (across a junction too,
+    # which may hide a missed bounce rather than a hit).
+    anchor = _best_supported_state(ctx, association)
+    starts.append((_propagated(ctx, states, segment.t, anchor), np.zeros_like(kinds), None, False))
+    if segment.bounce_fill is not None:
+        # The other reading of each junction: a bounce the filter missed, no hit.
+        fill_states, fill_planes = segment.bounce_fill
+        starts.append((fill_states, np.zeros_like(kinds), fill_planes[1:], True))
+    penalty = _hit_penalty(problem)
+    robust, score = None, np.inf
+    for x, k, planes, keep in starts:
+        candidate = solve_segment(
+            problem, x, k, initial_planes=planes, keep_initial_planes=keep, with_covariance=False
+        )
+        candidate_score = _truncated_cost(problem, candidate) + penalty * np.sum(candidate.kinds == HIT)
+        if candidate_score < score:
+            robust, score = candidate, candidate_score
+        if _consistent(problem, robust):
+            break
+    if np.sum(all_depth) < 5:
+        origin = np.asarray(ctx.scene.translation)
+        for scale in (0.6, 1.6):
+            scaled = robust.states.copy()
+            scaled[:, :3] = origin + scale * (scaled[:, :3] - origin)
+            scaled[:, 3:] *= scale
+            hits = np.where(robust.kinds == HIT, HIT, 0)
+            alternative = solve_segment(problem, scaled, hits, with_covariance=False)
+            alternative_score = _truncated_cost(problem, alternative)
+            alternative_score += penalty * np.sum(alternative.kinds == HIT)
+            if alternative_score < score:
+                robust, score = alternative, alternative_score
+    return robust, problem, all_depth, score
 
 
 def _truncated_cost(problem: SegmentProblem, solution: SegmentSolution) -> float:
@@ -604,42 +813,72 @@ def _quad(residual: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return np.einsum("ni,ni->n", residual, np.linalg.solve(cov, residual[..., None])[..., 0])
 
 
+JUNCTION_COARSE_TRIALS = 4
+
+
+def _best_hit_interval(
+    local: SegmentProblem, states: np.ndarray, kinds: np.ndarray, planes: np.ndarray, first: int, last: int
+) -> tuple[int, SegmentSolution]:
+    """The interval in [first, last] where one hit explains the window best, and that window's
+    solution: coarse to fine, since the cost varies smoothly with the hit's place across a gap."""
+    solved: dict[int, SegmentSolution] = {}
+
+    def cost(interval: int) -> float:
+        if interval not in solved:
+            trial_kinds, trial_planes = kinds.copy(), planes.copy()
+            trial_kinds[interval], trial_planes[interval] = HIT, NO_PLANE
+            solved[interval] = solve_segment(
+                local, states, trial_kinds, initial_planes=trial_planes, with_covariance=False
+            )
+        return solved[interval].chi2
+
+    stride = max(1, (last - first + 1) // JUNCTION_COARSE_TRIALS)
+    coarse = min(range(first, last + 1, stride), key=cost)
+    fine = min(range(max(first, coarse - stride + 1), min(last, coarse + stride - 1) + 1), key=cost)
+    return fine, solved[fine]
+
+
+@dataclass
+class _HitPlan:
+    """Hits decided by local window solves, with those windows' solutions spliced into the track
+    (a whole-track re-solve from the old states would start far from the new optimum)."""
+
+    kinds: np.ndarray
+    states: np.ndarray
+    planes: np.ndarray
+
+    @classmethod
+    def start(cls, solution: SegmentSolution) -> _HitPlan:
+        return cls(solution.kinds.copy(), solution.states.copy(), solution.planes.copy())
+
+    def splice(self, a: int, window: SegmentSolution) -> None:
+        self.states[a : a + window.states.shape[0]] = window.states
+        self.planes[a : a + window.planes.shape[0]] = window.planes
+        hits = np.flatnonzero(window.kinds == HIT) + a
+        self.kinds[hits], self.planes[hits] = HIT, NO_PLANE
+
+
 def _place_junction_hits(
     problem: SegmentProblem, solution: SegmentSolution, junctions: tuple[tuple[int, int], ...]
-) -> np.ndarray:
+) -> _HitPlan:
     """Move each junction's hit to the interval of the gap that explains the data best
     (local window solves); drop it where no hit beats the BIC penalty."""
-    kinds = solution.kinds.copy()
+    plan = _HitPlan.start(solution)
+    kinds = plan.kinds
     penalty = 3.0 * np.log(max(int(problem.meas_state.size), 2))
     for first, last in junctions:
         kinds[first : last + 1] = np.where(kinds[first : last + 1] == HIT, 0, kinds[first : last + 1])
         a = max(0, first - HIT_WINDOW_FRAMES)
         b = min(kinds.size, last + HIT_WINDOW_FRAMES + 1)
-        local = _window(problem, a, b)
+        local = _window(problem, a, b, TRIAL_ITERATIONS)
         if local is None:
             continue
-        planes = solution.planes[a:b].copy()
-        base = solve_segment(
-            local, solution.states[a : b + 1], kinds[a:b], initial_planes=planes, with_covariance=False
-        )
-        best_cost, best_interval = base.chi2 - penalty, -1
-        for interval in range(first, last + 1):
-            trial_kinds = kinds[a:b].copy()
-            trial_kinds[interval - a] = HIT
-            trial_planes = planes.copy()
-            trial_planes[interval - a] = NO_PLANE
-            trial = solve_segment(
-                local,
-                solution.states[a : b + 1],
-                trial_kinds,
-                initial_planes=trial_planes,
-                with_covariance=False,
-            )
-            if trial.chi2 < best_cost:
-                best_cost, best_interval = trial.chi2, interval
-        if best_interval >= 0:
-            kinds[best_interval] = HIT
-    return kinds
+        planes = plan.planes[a:b].copy()
+        window_states = plan.states[a : b + 1].copy()
+        base = solve_segment(local, window_states, kinds[a:b], initial_planes=planes, with_covariance=False)
+        _, best = _best_hit_interval(local, window_states, kinds[a:b], planes, first - a, last - a)
+        plan.splice(a, best if best.chi2 < base.chi2 - penalty else base)
+    return plan
 
 
 def _hit_candidates(problem: SegmentProblem, solution: SegmentSolution) -> list[int]:
@@ -667,13 +906,14 @@ def _hit_candidates(problem: SegmentProblem, solution: SegmentSolution) -> list[
     return [i for i in ordered if not (i in seen or seen.add(i)) and 0 <= i < chi2_interval.size]
 
 
-def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> np.ndarray:
+def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan:
     """Insert velocity-free intervals where the data demand it (BIC on the local cost drop).
 
     Each candidate is tested on a local window around it (with a hit at it or a neighbour),
     and accepted when the drop in cost beats the BIC penalty of 3 extra velocity parameters.
     """
-    kinds = solution.kinds.copy()
+    plan = _HitPlan.start(solution)
+    kinds = plan.kinds
     kinds[kinds == BOUNCE] = 0
     measurement_count = max(int(problem.meas_state.size), 2)
     penalty = 3.0 * np.log(measurement_count)
@@ -685,17 +925,13 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> np.ndarr
             continue
         a = max(0, peak - HIT_WINDOW_FRAMES)
         b = min(kinds.size, peak + HIT_WINDOW_FRAMES + 1)  # intervals a..b-1, states a..b
-        local = _window(problem, a, b)
+        local = _window(problem, a, b, TRIAL_ITERATIONS)
         if local is None:
             continue
         base = solve_segment(
-            local,
-            solution.states[a : b + 1],
-            kinds[a:b],
-            initial_planes=solution.planes[a:b],
-            with_covariance=False,
+            local, plan.states[a : b + 1], kinds[a:b], initial_planes=plan.planes[a:b], with_covariance=False
         )
-        best_gain, best_interval = 0.0, -1
+        best: SegmentSolution | None = None
         for interval in range(peak - 2, peak + 2):
             if interval < a or interval >= b or kinds[interval] == HIT:
                 continue
@@ -706,23 +942,33 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> np.ndarr
             trial = solve_segment(
                 local, base.states, trial_kinds, initial_planes=trial_planes, with_covariance=False
             )
-            gain = base.chi2 - trial.chi2
-            if gain > best_gain:
-                best_gain, best_interval = gain, interval
-        if best_interval >= 0 and best_gain > penalty:
-            kinds[best_interval] = HIT
-            blocked[max(0, best_interval - 3) : best_interval + 4] = True
+            if best is None or trial.chi2 < best.chi2:
+                best = trial
+        if best is not None and base.chi2 - best.chi2 > penalty:
+            interval = int(np.flatnonzero((best.kinds == HIT) & (kinds[a:b] != HIT))[0]) + a
+            plan.splice(a, best)
+            blocked[max(0, interval - 3) : interval + 4] = True
         else:
             blocked[peak] = True
-    return kinds
+    return plan
 
 
-def _window(problem: SegmentProblem, a: int, b: int) -> SegmentProblem | None:
+TRIAL_ITERATIONS = 6
+"""LM iterations of a local hit trial: it starts next to its answer and is only compared."""
+
+
+def _window(
+    problem: SegmentProblem, a: int, b: int, max_iterations: int | None = None
+) -> SegmentProblem | None:
     keep = (problem.meas_state >= a) & (problem.meas_state <= b)
     if np.sum(keep) < 4:
         return None
+    options = problem.options
+    if max_iterations is not None:
+        options = replace(options, max_iterations=max_iterations)
     return replace(
         problem,
+        options=options,
         t=problem.t[a : b + 1],
         meas_state=problem.meas_state[keep] - a,
         meas_uvd=problem.meas_uvd[keep],

@@ -151,6 +151,10 @@ class FilteredSegment:
     bounce_plane: np.ndarray  # (K,) plane index entered in the interval ending at this frame, −1 none
     junctions: tuple[tuple[int, int], ...] = ()
     """Interval ranges [first, last] where two filter tracks were joined: a hit lies in each."""
+    bounce_fill: tuple[np.ndarray, np.ndarray] | None = None
+    """For joined tracks: (states, bounce_plane) with every gap filled by propagating the earlier
+    piece through the bounce model instead — the other explanation of a lost ball (a bounce
+    the filter missed rather than a hit)."""
 
 
 def initial_hypothesis(
@@ -272,12 +276,22 @@ def run_filter(
             if h.hits_in_last(options.confirm_window) >= options.confirm_hits
             and np.linalg.norm(h.x[3:]) <= options.max_speed
         ]
-        if confirmed and (track is None or t - track.last_hit_time >= switch_after):
+        best = (
+            max(confirmed, key=lambda h: (h.hits_in_last(options.confirm_window), -np.trace(h.P[:3, :3])))
+            if confirmed
+            else None
+        )
+        # The tentative takes over when the track has lost the ball for a while, or when it
+        # explains more of the recent frames than the track does (a track kept alive by a
+        # stray association now and then is not healthy).
+        if best is not None and (
+            track is None
+            or t - track.last_hit_time >= switch_after
+            or best.hits_in_last(options.confirm_window) > track.hits_in_last(options.confirm_window)
+        ):
             if track is not None:
                 segments.append(_finish(track))
-            track = max(
-                confirmed, key=lambda h: (h.hits_in_last(options.confirm_window), -np.trace(h.P[:3, :3]))
-            )
+            track = best
             _trim_leading_misses(track)
             tentatives = []
             continue

@@ -29,7 +29,13 @@ from fmograph.smoother.options import SmootherOptions
 
 MOTION, BOUNCE, HIT = 0, 1, 2
 _TRACE = False
-MAX_REJECTIONS = 4
+MAX_REJECTIONS = 8
+INITIAL_DAMPING = 1e-4
+"""LM's first damping, relative to the mean diagonal of JᵀJ (whitened motion factors make that
+diagonal ~1e5 at 60 fps, so an absolute λ would start orders of magnitude too small)."""
+MAX_POSITION_STEP = 3.0
+"""Metres: the largest position change one LM step may make (else the damping grows)."""
+SCHEDULE_COST_GROWTH = 1.5
 
 
 @dataclass(frozen=True)
@@ -525,6 +531,12 @@ def _chain_ordering(K: int, extra: int) -> gtsam.Ordering:
 # ---------------------------------------------------------------------------------------------
 
 
+def _mean_information(lin: _Linearised, K: int) -> float:
+    """The mean diagonal entry of JᵀJ over the state variables: the scale LM damping is relative to."""
+    total = sum(float(np.sum(blocks**2)) for blocks in (lin.unary_A, lin.pair_A_i, lin.pair_A_j, lin.bound_A))
+    return max(total / (6.0 * K), 1e-12)
+
+
 def schedule_bounces(
     model: BallisticModel,
     surfaces: Surfaces,
@@ -613,7 +625,7 @@ def solve_segment(
         kinds_now = base_kinds
         planes = np.full(K - 1, NO_PLANE) if initial_planes is None else np.array(initial_planes, copy=True)
     lin = linearise(problem, states, kinds_now, planes, surface, drag)
-    damping = 1e-4
+    damping = INITIAL_DAMPING * _mean_information(lin, K)
     converged = False
     iteration = 0
     rejections = 0
@@ -629,6 +641,17 @@ def solve_segment(
             if damping > 1e8:
                 break
             continue
+        # A linearisation far from its validity (a contact switching, a pixel-only range): a
+        # Gauss–Newton step of tens of metres lands in another basin.  Shorten it (a re-solve
+        # with more damping costs little next to a linearisation).
+        while step.size and np.max(np.abs(step[:, :3])) > MAX_POSITION_STEP and damping < 1e8:
+            damping *= 10.0
+            try:
+                step, surface_step, drag_step = _solve_step(
+                    problem, lin, states, surface, drag, planes, kinds_now, damping
+                )
+            except RuntimeError:
+                break
         new_states = states + step
         new_surface = surface.copy()
         for plane, plane_step in surface_step.items():
@@ -650,12 +673,18 @@ def solve_segment(
             )
         new_lin = linearise(problem, new_states, new_kinds, new_planes, new_surface, new_drag)
         schedule_changed = not (np.array_equal(new_kinds, kinds_now) and np.array_equal(new_planes, planes))
+        if schedule_changed and new_lin.cost > SCHEDULE_COST_GROWTH * lin.cost:
+            # The new schedule does not fit this step yet: take the step under the old one.
+            new_kinds, new_planes, schedule_changed = kinds_now, planes, False
+            new_lin = linearise(problem, new_states, new_kinds, new_planes, new_surface, new_drag)
         if _TRACE:
             print(
                 f"it {iteration} K {K} cost {lin.cost:.4f} -> {new_lin.cost:.4f} damping {damping:.1e} "
                 f"changed {schedule_changed} step {np.max(np.abs(step)):.2e}"
             )
-        if new_lin.cost <= lin.cost or schedule_changed:
+        # A changed bounce schedule changes the cost function itself, so a higher cost may still
+        # be progress — but not a multiple of it, which is a step into another basin.
+        if new_lin.cost <= lin.cost or (schedule_changed and new_lin.cost <= SCHEDULE_COST_GROWTH * lin.cost):
             relative = (lin.cost - new_lin.cost) / max(lin.cost, 1e-12)
             step_size = float(np.max(np.abs(step))) if step.size else 0.0
             states, surface, drag, kinds_now, planes, lin = (
