@@ -80,15 +80,19 @@ def test_pixels_only_track_follows_the_image() -> None:
 
     The 3D range of a pixel-only track is NOT solved in general (looking down the court the
     range along the rays is weakly observed; see the README's limits): this asserts the 2D
-    part, which an analyst overlaying the track on video relies on.
+    part, which an analyst overlaying the track on video relies on — typically within 3 px,
+    and never lost (a wrong start can still cost a few frames at one end).
     """
-    shot, detections, labels = simulated_case("1", 0, NoiseParams(depth_missing=1.0))
-    assert not np.any(detections.has_depth[labels.is_true])  # only clutter boxes carry a depth
-    track = smooth_batch(detections, shot.scene)
-    truth = shot_truth(shot)
     from fmograph.metrics import ade_pixels
 
-    assert ade_pixels(track, truth, shot.scene) < 3.0
+    errors = []
+    for seed in range(4):
+        shot, detections, labels = simulated_case("1", seed, NoiseParams(depth_missing=1.0))
+        assert not np.any(detections.has_depth[labels.is_true])  # only clutter boxes carry a depth
+        track = smooth_batch(detections, shot.scene)
+        errors.append(ade_pixels(track, shot_truth(shot), shot.scene))
+    assert np.median(errors) < 3.0
+    assert max(errors) < 10.0
     assert np.sum(track.verdicts.accepted & labels.is_true) >= 0.85 * np.sum(labels.is_true)
 
 

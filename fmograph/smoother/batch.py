@@ -414,6 +414,7 @@ def _propagated(ctx: _Context, states: np.ndarray, t: np.ndarray, anchor: int) -
 
 SETTLE_FRAMES = 5
 """States into a filter piece before its state is taken as settled (the first are tentative)."""
+MIN_ANCHOR_DEPTHS = 4
 
 
 def _back_filled(ctx: _Context, segment: FilteredSegment, states: np.ndarray) -> np.ndarray:
@@ -428,13 +429,15 @@ def _back_filled(ctx: _Context, segment: FilteredSegment, states: np.ndarray) ->
     return states
 
 
-def _best_supported_state(ctx: _Context, association: np.ndarray, half_window: int = 6) -> int:
-    """The state with the most associated depths around it (the best-pinned range)."""
+def _best_supported_state(ctx: _Context, association: np.ndarray, half_window: int = 6) -> int | None:
+    """The state with the most associated depths around it (the best-pinned range), or None
+    where no state has ``MIN_ANCHOR_DEPTHS`` depths around it."""
     has_depth = np.zeros(association.shape, dtype=float)
     chosen = association >= 0
     has_depth[chosen] = np.isfinite(ctx.meas.depth[association[chosen]])
     support = np.convolve(has_depth, np.ones(2 * half_window + 1), mode="same")
-    return int(np.argmax(support))
+    best = int(np.argmax(support))
+    return best if support[best] >= MIN_ANCHOR_DEPTHS else None
 
 
 def _repair_heads(
@@ -543,7 +546,8 @@ def _robust_pass(
     # was missing, physics carries the range from where it was measured (across a junction too,
     # which may hide a missed bounce rather than a hit).
     anchor = _best_supported_state(ctx, association)
-    starts.append((_propagated(ctx, states, segment.t, anchor), np.zeros_like(kinds), None, False))
+    if anchor is not None:
+        starts.append((_propagated(ctx, states, segment.t, anchor), np.zeros_like(kinds), None, False))
     if segment.bounce_fill is not None:
         # The other reading of each junction: a bounce the filter missed, no hit.
         fill_states, fill_planes = segment.bounce_fill
