@@ -156,10 +156,10 @@ class RunResult:
     seconds_per_frame: float
 
 
-def run_one(job: tuple[str, int]) -> list[RunResult]:
-    scenario, seed = job
+def run_one(job: tuple[str, int, str]) -> list[RunResult]:
+    scenario, seed, depth_dropout = job
     shot = make_scenario(scenario, seed)
-    detections, labels = detections_from_truth(shot, seed=seed)
+    detections, labels = detections_from_truth(shot, NoiseParams(depth_dropout=depth_dropout), seed=seed)
     truth = shot_truth(shot)
     results = []
     for name in TRACKERS:
@@ -205,9 +205,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenarios", default="1,2,3,4,5,rally")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", help="also write the Markdown table here")
+    parser.add_argument(
+        "--depth-dropout",
+        choices=("uniform", "sensor"),
+        default="uniform",
+        help="how true detections lose their depth: uniformly (default) or as the rendered stereo "
+        "sensor loses a small, blurred ball (far and fast balls mostly have none)",
+    )
     args = parser.parse_args(argv)
     scenarios = args.scenarios.split(",")
-    jobs = [(s, seed) for s in scenarios for seed in range(args.seeds)]
+    jobs = [(s, seed, args.depth_dropout) for s in scenarios for seed in range(args.seeds)]
     with ProcessPoolExecutor(args.workers) as pool:
         results = [r for rs in pool.map(run_one, jobs) for r in rs]
 
@@ -249,7 +256,9 @@ def main(argv: list[str] | None = None) -> int:
             )
     table = "\n".join(lines)
     print(
-        f"Medians over {args.seeds} seeds per scenario (python bench/bench_batch.py --seeds {args.seeds})\n"
+        f"Medians over {args.seeds} seeds per scenario (python bench/bench_batch.py --seeds {args.seeds}"
+        + (f" --depth-dropout {args.depth_dropout}" if args.depth_dropout != "uniform" else "")
+        + ")\n"
     )
     print(table)
     checks = [

@@ -27,6 +27,8 @@ BENCHES: list[tuple[str, list[str], list[str]]] = [
     ("bench_speed.py", [], ["--minutes", "0.5"]),
     ("bench_online.py", [], ["--seeds", "1", "--minutes", "1", "--latency-seconds", "10"]),
     ("bench_detect.py", [], []),
+    ("bench_track.py", [], ["--repeats", "1", "--scenarios", "rally"]),
+    ("bench_track_accuracy.py", [], ["--seeds", "0", "--scenarios", "1"]),
     ("bench_dask.py", [], []),
     (
         "compare.py",

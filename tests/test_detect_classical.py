@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from synthetic_rgbd import ball_clip, small_scene, textured_background
 
 from fmograph.camera import surface_depth
+from fmograph.depth import sample_depth
 from fmograph.detect.base import Frame, as_frame
-from fmograph.detect.classical import ClassicalDetector, ClassicalOptions, temporal_median
+from fmograph.detect.classical import (
+    ClassicalDetector,
+    ClassicalOptions,
+    _median_network,
+    _search_boxes,
+    _strongest_blobs,
+    temporal_median,
+)
 from fmograph.model import Detections
 
 
@@ -75,6 +84,7 @@ def test_depth_is_the_ball_surface_not_the_wall() -> None:
     truth = np.interp(best.frame, np.arange(30), clip.ball_depth) - clip.scene.ball.radius
     assert np.nanmedian(np.abs(best.depth - truth)) < 0.02
     assert np.nanmax(best.depth) < 6.0  # never the wall at 8 m
+    assert 0.0 < detector.last_report.depth_seconds < detector.last_report.seconds
     sigma = detector.last_report.depth_sigma[detections.conf >= 0.3]
     assert np.all(np.isfinite(sigma[best.has_depth])) and np.all(sigma[best.has_depth] > 0)
 
@@ -137,12 +147,70 @@ def test_empty_input_gives_empty_detections() -> None:
     assert detector.last_report.frames == 0
 
 
-def test_temporal_median_matches_numpy() -> None:
-    rng = np.random.default_rng(0)
-    images = [rng.integers(0, 256, (7, 9, 3), dtype=np.uint8) for _ in range(7)]
-    assert np.array_equal(temporal_median(images), np.median(np.stack(images), axis=0).astype(np.uint8))
+@pytest.mark.parametrize("count", [1, 3, 5, 7, 9, 11, 13, 21])
+def test_temporal_median_matches_numpy(count: int) -> None:
+    rng = np.random.default_rng(count)
+    for _ in range(5):
+        images = [rng.integers(0, 256, (7, 9, 3), dtype=np.uint8) for _ in range(count)]
+        expected = np.median(np.stack(images), axis=0).astype(np.uint8)
+        assert np.array_equal(temporal_median(images), expected)
     with pytest.raises(ValueError, match="odd"):
-        temporal_median(images[:4])
+        temporal_median([images[0], images[0]])
+
+
+def test_median_network_is_pruned() -> None:
+    # The pruned network does fewer image operations than the full transposition sort.
+    operations = sum(int(low) + int(high) for _, low, high in _median_network(11))
+    assert operations < 0.8 * 11 * 10
+
+
+def test_search_boxes_match_connected_components() -> None:
+    rng = np.random.default_rng(3)
+    mask = cv2.dilate((rng.random((90, 120)) > 0.995).astype(np.uint8), np.ones((3, 3), np.uint8))
+    mask[10:14, 50:70] = 1  # one elongated blob
+    count, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    expected = sorted(map(tuple, stats[1:count, :4].tolist()))
+    boxes = _search_boxes(mask)
+    assert sorted(map(tuple, boxes[:, :4].tolist())) == expected
+    assert np.all(boxes[:, 4] >= 1)
+
+
+def test_noise_specks_do_not_join_a_tiny_ball() -> None:
+    # A 2×2 ball well above the threshold, and one noise pixel just over the low
+    # hysteresis threshold (10 here) a pixel's gap below it: closing joins them, but the
+    # speck has no core of its own and must not widen the ball.
+    difference = np.full((12, 12), 2.0, np.float32)
+    difference[5:7, 5:7] = 40.0
+    difference[8, 6] = 11.0
+    high = np.full_like(difference, 12.0)
+    blobs = _strongest_blobs(difference, high, 3)
+    assert len(blobs) == 1
+    rows, cols = blobs[0]
+    assert sorted(zip(rows.tolist(), cols.tolist(), strict=True)) == [(5, 5), (5, 6), (6, 5), (6, 6)]
+    # A second piece with its own core (a streak crossing the ball's own colour) does rejoin.
+    difference[8, 6] = 30.0
+    rows, cols = _strongest_blobs(difference, high, 3)[0]
+    assert (8, 6) in set(zip(rows.tolist(), cols.tolist(), strict=True))
+
+
+def test_depth_sampled_on_a_crop_equals_the_whole_image() -> None:
+    clip = ball_clip(8, seed=5, ball_depth=4.0, wall_depth=8.0)
+    detector = ClassicalDetector()
+    for depth in clip.depths:
+        detector._depth_background.push(depth)
+    depth_image = clip.depths[-1]
+    u, v, w, h = float(clip.u[-1]), float(clip.v[-1]), 9.0, 7.0
+    expected = sample_depth(
+        depth_image, u, v, w, h, clip.scene, "cluster", radius_px=3.0, background=detector._depth_background
+    )
+    got = detector._sample_depth_near(depth_image, u, v, w, h, clip.scene, 3.0)
+    assert np.isfinite(got[0])
+    assert got == pytest.approx((float(expected[0][0]), float(expected[1][0])), rel=1e-12)
+    height, width = depth_image.shape
+    edge = detector._sample_depth_near(depth_image, width - 1.0, height - 1.0, 9.0, 7.0, clip.scene, 3.0)
+    full = sample_depth(depth_image, width - 1.0, height - 1.0, 9.0, 7.0, clip.scene, "cluster",
+                        radius_px=3.0, background=detector._depth_background)  # fmt: skip
+    assert np.array_equal(np.isnan(edge), np.isnan([full[0][0], full[1][0]]))
 
 
 def test_rendered_court_recording(tmp_path) -> None:

@@ -94,6 +94,7 @@ class DetectionReport:
     rejected: dict[str, int] = field(default_factory=dict)
     depth_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))
     seconds: float = 0.0
+    depth_seconds: float = 0.0  # of ``seconds``, the time spent sampling depth
 
     def reject(self, reason: str, count: int = 1) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + count
@@ -186,6 +187,7 @@ class DetectionBuilder:
             h=np.array([c.h for _, _, c in rows]),
             conf=np.array([c.conf for _, _, c in rows]),
             depth=depth,
+            depth_sigma=self._report.depth_sigma,
         )
 
 
@@ -196,6 +198,7 @@ def penalise_recurring(
     radius_px: float = 2.0,
     window: int = 30,
     min_conf: float = 0.05,
+    min_gap: int = 3,
 ) -> tuple[Detections, np.ndarray]:
     """Lower the confidence of candidates that recur on the same pixels in other frames.
 
@@ -216,7 +219,7 @@ def penalise_recurring(
     recurrences = np.zeros(len(detections))
     for row, others in enumerate(neighbours):
         gaps = np.abs(detections.frame[others] - detections.frame[row])
-        recent = (gaps >= 3) & (gaps <= window)
+        recent = (gaps >= min_gap) & (gaps <= window)
         recurrences[row] = np.unique(detections.frame[others][recent]).size
     conf = detections.conf / (1.0 + penalty * recurrences)
     keep = conf >= min_conf

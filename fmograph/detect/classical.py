@@ -2,8 +2,8 @@
 
 1. **Background** — a per-pixel temporal median of key frames (every
    ``key_stride``-th frame) within ±``background_window`` frames, *looking
-   ahead* as well as back.  A ball moving more than its diameter every few
-   frames never survives the median, and the first frames work as well as the
+   ahead* as well as back, rebuilt every ``model_stride`` frames.  A ball moving
+   more than its diameter every few frames never survives the median, and the first frames work as well as the
    rest (a learning-rate model such as MOG2 needs a warm-up and slowly absorbs
    a ball that hangs at its apex).  The median is computed on a downscaled
    *search image* for the whole frame and at full resolution only inside the
@@ -13,9 +13,12 @@
    lamps stays quiet; where that deviation is huge (a player keeps crossing),
    the frames ``motion_gap`` before and after stand in as the background.
 2. **Search** — pixels whose largest channel difference exceeds the threshold
-   are grouped into connected blobs on the search image.
+   are grouped into connected blobs on the search image (their outer contours'
+   boxes).
 3. **Refine** at full resolution in a box around each blob, with hysteresis
-   (seeded by pixels above the threshold) so a faint streak keeps its ends.
+   (seeded by pixels above the threshold) so a faint streak keeps its ends; the
+   pieces of a broken streak rejoin only if each has such a core, so noise specks
+   beside a ball of a pixel or two do not widen it.
    Second moments give the axes: a ball of radius R smeared over a length L
    has variances R²/4 + L²/12 along and R²/4 across, so R and L come out of the
    eigenvalues.  The centre of an elongated blob is the midpoint of its extent
@@ -26,22 +29,26 @@
    would have touching the surface behind it; else the scene's depth range),
    the streak must not be longer than the fastest ball could smear in one
    exposure, and the blob must fill its ellipse.  ``conf`` multiplies a size, a
-   shape and a contrast score, each in [0, 1].
+   shape and a contrast score, each in [0, 1]; over a moving player a blob with
+   no depth of its own (a hand, a shoe edge) keeps only ``moving_without_depth`` of it.
 5. **Over the whole clip** — blobs that recur at the same place in other
-   frames are penalised (the ball moves; lamps, codec artefacts and a slowly
-   moving player's limbs do not), and each blob's colour change is scored
+   frames (``static_min_gap`` or more away) are penalised (the ball moves; lamps,
+   codec artefacts and a slowly moving player's limbs do not), and each blob's
+   colour change is scored
    against the one the ball's colour would cause (learnt from the confident
    blobs unless ``ball_rgb`` is given).
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from fmograph.camera import apparent_radius_px
 from fmograph.depth import DepthBackground, DepthMethod, sample_depth, valid_depth_mask
@@ -69,7 +76,8 @@ class ClassicalOptions:
 
     search_scale: int | None = None  # downscale factor of the search image; None: from the ball's size
     background_window: int = 20  # frames before and after that feed the median
-    key_stride: int = 4  # every n-th frame is a key frame (median sample); also the refresh period
+    key_stride: int = 4  # every n-th frame is a key frame (median sample)
+    model_stride: int = 8  # the median background is rebuilt every n frames (a multiple of key_stride)
     threshold_sigmas: float = 5.0
     min_contrast: float = 12.0  # grey levels
     min_depth: float = 0.5  # m, the nearest a ball can be (its largest apparent size)
@@ -77,16 +85,18 @@ class ClassicalOptions:
     radius_px_range: tuple[float, float] = (1.0, 60.0)  # used without a scene
     max_speed: float = 80.0  # m/s
     exposure: float | None = None  # s; None: half the frame period
-    min_fill: float = 0.45
+    min_fill: float = 0.35  # the blob must fill this much of its stadium (tiny blobs are ragged)
     max_candidates: int = 5
     max_blobs: int = 40  # search blobs refined per frame, the largest first
     blobs_per_region: int = 3  # full-resolution blobs scored per refined region
     motion_gap: int = 2  # frames before/after that stand in for an unreliable background
     motion_threshold: float = 36.0  # the threshold there (grey levels)
+    moving_without_depth: float = 0.5  # conf × this for a blob there with no depth of its own
     min_conf: float = 0.05
     static_penalty: float = 0.5  # conf ÷ (1 + penalty × frames with a blob at the same place)
     static_radius_px: float = 2.0
     static_window: int = 30
+    static_min_gap: int = 8  # frames: nearer ones are the same pass of a slowly moving ball
     ball_rgb: tuple[float, float, float] | None = None  # None: learnt from the confident blobs
     colour_weight: float = 0.7  # 0 turns colour scoring off
     colour_min_conf: float = 0.45
@@ -103,6 +113,7 @@ class ClassicalDetector:
         self.last_ball_rgb: tuple[float, float, float] | None = None  # the colour used for scoring
         self._colours: dict[tuple[int, float, float], _BlobColour] = {}
         self._depth_background = DepthBackground()
+        self._depth_seconds = 0.0
 
     def detect(self, frames: Iterable[FrameLike], *, scene: Scene | None = None) -> Detections:
         """Detect the ball in each frame; ``scene`` gives the camera (sizes, depth sampling)."""
@@ -111,9 +122,12 @@ class ClassicalDetector:
         builder = DetectionBuilder(report)
         self._colours = {}
         self._depth_background = DepthBackground()
+        self._depth_seconds = 0.0
         stream: _BackgroundStream | None = None
         for frame in iterate_frames(frames):
+            pushed = time.perf_counter()
             self._depth_background.push(frame.depth)
+            self._depth_seconds += time.perf_counter() - pushed
             if stream is None:
                 stream = _BackgroundStream(self.options, frame.rgb.shape[:2], scene)
             for ready, small, model in stream.push(frame):
@@ -126,6 +140,7 @@ class ClassicalDetector:
         detections, report.depth_sigma = self._score_colour(detections, report)
         self._colours = {}
         report.seconds = time.perf_counter() - started
+        report.depth_seconds = self._depth_seconds
         self.last_report = report
         return detections
 
@@ -139,15 +154,13 @@ class ClassicalDetector:
         report: DetectionReport,
     ) -> list[Candidate]:
         options = self.options
-        background, threshold = stream.small_background(model)
-        difference = _channel_max_difference(small, background)
+        _, threshold, difference, _ = stream.small_difference(model, small)
         mask = (difference > threshold).astype(np.uint8)
         mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))  # join the fragments of a faint streak
-        count, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-        blobs = stats[1:count]
+        blobs = _search_boxes(mask)
         if blobs.shape[0] > options.max_blobs:
             report.reject("max_blobs", blobs.shape[0] - options.max_blobs)
-            blobs = blobs[np.argsort(-blobs[:, cv2.CC_STAT_AREA])[: options.max_blobs]]
+            blobs = blobs[np.argsort(-blobs[:, 4], kind="stable")[: options.max_blobs]]
         scale = stream.scale
         candidates: list[Candidate] = []
         for x, y, w, h, _ in blobs:
@@ -197,10 +210,12 @@ class ClassicalDetector:
         if options.ball_rgb is not None:
             reference = np.asarray(options.ball_rgb, float)
         else:
+            # Only blobs seen against the median background: in front of a moving player the
+            # neighbours' colours stand in, and the mixing undone there gives no ball colour.
             confident = [
                 c.ball
                 for c, conf in zip(colours, detections.conf, strict=True)
-                if c is not None and c.radius >= 1.5 and conf >= options.colour_min_conf
+                if c is not None and c.reliable and c.radius >= 1.5 and conf >= options.colour_min_conf
             ]
             if len(confident) < options.colour_min_blobs:
                 return detections, report.depth_sigma
@@ -233,8 +248,30 @@ class ClassicalDetector:
         options = self.options
         return penalise_recurring(
             detections, report, options.static_penalty, options.static_radius_px, options.static_window,
-            options.min_conf,
+            options.min_conf, options.static_min_gap,
         )  # fmt: skip
+
+    def _sample_depth_near(
+        self, depth_image: np.ndarray, u: float, v: float, w: float, h: float, scene: Scene, radius_px: float
+    ) -> tuple[float, float]:
+        """:func:`~fmograph.depth.sample_depth` of one box, handed only the pixels around it.
+
+        The sampler reads nothing outside the box, so a crop gives the same result,
+        while converting and masking the whole 720p image for each blob cost more than
+        the sampling itself.  The time goes to the report's ``depth_seconds``.
+        """
+        started = time.perf_counter()
+        height, width = depth_image.shape
+        x0, x1 = max(int(np.floor(u - w / 2)) - 1, 0), min(int(np.ceil(u + w / 2)) + 1, width)
+        y0, y1 = max(int(np.floor(v - h / 2)) - 1, 0), min(int(np.ceil(v + h / 2)) + 1, height)
+        if x1 <= x0 or y1 <= y0:
+            return np.nan, np.nan
+        sampled, sigma = sample_depth(
+            depth_image[y0:y1, x0:x1], u - x0, v - y0, w, h, scene, self.options.depth_method,
+            radius_px=radius_px, background=self._depth_background.crop(y0, y1, x0, x1),
+        )  # fmt: skip
+        self._depth_seconds += time.perf_counter() - started
+        return float(sampled[0]), float(sigma[0])
 
     def _refine(
         self,
@@ -250,15 +287,15 @@ class ClassicalDetector:
         x1, y1 = min(box[2], width), min(box[3], height)
         if x1 - x0 < 2 or y1 - y0 < 2:
             return [(None, "size")]
-        background, high = stream.full_background(model, x0, y0, x1, y1)
-        difference = _channel_max_difference(frame.rgb[y0:y1, x0:x1], background).astype(np.float32)
+        background, high, difference, moving = stream.full_difference(model, frame.rgb, x0, y0, x1, y1)
+        difference = difference.astype(np.float32)
         # Several blobs per region: the low-resolution search may merge the ball with a
         # nearby player into one region, while at full resolution they are apart.
         blobs = _strongest_blobs(difference, high, self.options.blobs_per_region)
         if not blobs:
             return [(None, "contrast")]
         return [
-            self._score_blob(frame, rows, cols, (x0, y0), difference, high, background, stream, scene)
+            self._score_blob(frame, rows, cols, (x0, y0), difference, high, background, moving, stream, scene)
             for rows, cols in blobs
         ]
 
@@ -271,6 +308,7 @@ class ClassicalDetector:
         difference: np.ndarray,
         high: np.ndarray,
         background: np.ndarray,
+        moving: np.ndarray | None,
         stream: _BackgroundStream,
         scene: Scene | None,
     ) -> tuple[Candidate | None, str]:
@@ -283,20 +321,22 @@ class ClassicalDetector:
         box_w = float(cols.max() - cols.min() + 1)
         box_h = float(rows.max() - rows.min() + 1)
         candidate = Candidate(u, v, box_w, box_h, 0.0)
+        if shape.fill < options.min_fill:
+            return None, "shape"  # before sampling depth: the cheap test rejects most blobs
         depth, depth_sigma = np.nan, np.nan
         expected_radius = np.nan
         radius_range = stream.radius_range
         if frame.depth is not None and scene is not None:
-            sampled, sigma = sample_depth(
-                frame.depth, u, v, box_w, box_h, scene, options.depth_method,
-                radius_px=max(shape.radius - RADIUS_ALLOWANCE_PX, 0.5), background=self._depth_background,
-            )  # fmt: skip
-            depth, depth_sigma = float(sampled[0]), float(sigma[0])
+            depth, depth_sigma = self._sample_depth_near(
+                frame.depth, u, v, box_w, box_h, scene, max(shape.radius - RADIUS_ALLOWANCE_PX, 0.5)
+            )
             if np.isfinite(depth):
                 expected_radius = float(apparent_radius_px(scene, depth + scene.ball.radius))
             # The ball is in front of whatever surface lies behind it, so it looks at least
             # as large as it would touching that surface: a lower bound from the depth image.
+            surface_started = time.perf_counter()
             behind = _farthest_surface(frame.depth, u, v, 3.0 * max(box_w, box_h, 4.0))
+            self._depth_seconds += time.perf_counter() - surface_started
             if np.isfinite(behind):
                 smallest = float(apparent_radius_px(scene, behind + scene.ball.radius))
                 radius_range = (max(radius_range[0], 0.8 * smallest), radius_range[1])
@@ -307,12 +347,16 @@ class ClassicalDetector:
         max_streak = stream.max_travel_radii * reference_radius + 2.0
         if shape.length > 1.5 * max_streak:
             return None, "streak_length"
-        if shape.fill < options.min_fill:
-            return None, "shape"
         shape_score = min(1.0, (shape.fill - options.min_fill) / (0.85 - options.min_fill))
         peak = float(np.percentile(difference[rows, cols] / high[rows, cols], 90))
         contrast_score = float(np.clip((peak - 1.0) / 1.5, 0.0, 1.0))
         conf = size_score * (0.4 + 0.6 * shape_score) * (0.3 + 0.7 * contrast_score)
+        on_player = moving is not None and bool(np.any(moving[rows, cols]))
+        if on_player and not np.isfinite(depth):
+            # Over a moving player a ball-sized change is as likely a hand or a shoe edge; the
+            # ball in front of the player has its own nearer depth, the player's parts do not
+            # (they are the recent depth background there, which the sampler rejects).
+            conf *= options.moving_without_depth
         patch = frame.rgb[y0 : y0 + difference.shape[0], x0 : x0 + difference.shape[1]].astype(float)
         core = difference[rows, cols] >= 0.5 * float(difference[rows, cols].max())
         core_rows, core_cols = rows[core], cols[core]
@@ -327,11 +371,28 @@ class ClassicalDetector:
             background=background[core_rows, core_cols].astype(float).mean(axis=0),
             ball=np.clip(peak_background + (peak_rgb - peak_background) / coverage, 0.0, 255.0),
             radius=float(shape.radius),
+            reliable=moving is None or not bool(np.any(moving[rows, cols])),
         )
         return (
             Candidate(candidate.u, candidate.v, box_w, box_h, float(conf), depth, depth_sigma),
             "",
         )
+
+
+def _search_boxes(mask: np.ndarray) -> np.ndarray:
+    """(N, 5) ``x, y, w, h, pixels`` of the 8-connected blobs of a 0/1 mask.
+
+    Each 8-connected blob has one outer border, so the external contours give the
+    blobs' boxes at a fifth of the cost of ``connectedComponentsWithStats`` on a
+    whole search image (which computes the statistics of every pixel).
+    """
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    boxes = np.zeros((len(contours), 5), np.int64)
+    for row, contour in enumerate(contours):
+        x, y, w, h = cv2.boundingRect(contour)
+        boxes[row, :4] = x, y, w, h
+        boxes[row, 4] = cv2.countNonZero(mask[y : y + h, x : x + w])  # a neighbour's pixels may count too
+    return boxes
 
 
 def _strongest_blobs(
@@ -356,11 +417,13 @@ def _strongest_blobs(
     strength[0] = 0.0
     taken = np.zeros(difference.shape, bool)
     blobs: list[tuple[np.ndarray, np.ndarray]] = []
-    for label in np.argsort(-strength):
-        if strength[label] <= 0.0 or len(blobs) >= limit:
+    order = [int(label) for label in np.argsort(-strength) if strength[label] > 0.0]
+    # Each group's peak (inside any threshold) seeds its blob: one pass over the labels for all.
+    peaks = ndimage.maximum_position(difference, labels, order) if order else []
+    for peak in peaks:
+        if len(blobs) >= limit:
             break
-        in_label = np.where(labels == label, difference, -1.0)
-        seed = np.unravel_index(int(np.argmax(in_label)), difference.shape)  # its peak: inside any threshold
+        seed = (int(peak[0]), int(peak[1]))
         if taken[seed]:
             continue  # a fragment of a blob already grown
         low = np.maximum(0.5 * high, 0.25 * float(difference[seed]))
@@ -371,7 +434,11 @@ def _strongest_blobs(
         size = 2 * max(1, int(np.ceil(across))) + 1
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
         _, joined = cv2.connectedComponents(cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel), connectivity=8)
-        member = (joined == joined[seed]) & (mask > 0)
+        # Only pieces with a core of their own rejoin: a streak's fragments each keep pixels
+        # above ``high``, while the noise specks just over ``low`` near a tiny ball do not,
+        # and would otherwise double its apparent size and halve its fill.
+        pieces = np.unique(grown[(joined == joined[seed]) & (core > 0)])
+        member = np.isin(grown, pieces[pieces > 0])
         taken |= member
         blobs.append(np.nonzero(member))
     return blobs
@@ -383,6 +450,7 @@ class _BlobColour:
     background: np.ndarray  # mean background RGB there
     ball: np.ndarray  # the ball's colour implied by the strongest pixel, streak mixing undone
     radius: float
+    reliable: bool  # seen against the median background (not a moving player's neighbours)
 
 
 @dataclass(frozen=True)
@@ -483,6 +551,8 @@ class _BackgroundStream:
         self._pending: list[int] = []
         self._received = 0
         self._models: dict[int, _BackgroundModel] = {}
+        # A multiple of the key stride, so that each model is centred on a key frame.
+        self._model_stride = options.key_stride * max(1, round(options.model_stride / options.key_stride))
         self._current = 0
 
     def push(self, frame: Frame) -> Iterator[tuple[Frame, np.ndarray, _BackgroundModel]]:
@@ -504,9 +574,9 @@ class _BackgroundStream:
             yield from self._serve(self._pending.pop(0))
 
     def _serve(self, ordinal: int) -> Iterator[tuple[Frame, np.ndarray, _BackgroundModel]]:
-        block = ordinal // self.options.key_stride
+        block = ordinal // self._model_stride
         if block not in self._models:
-            self._models = {block: self._build_model(block * self.options.key_stride)}
+            self._models = {block: self._build_model(block * self._model_stride)}
         self._current = ordinal
         yield self._frames[ordinal], self._smalls[ordinal], self._models[block]
         self._evict(ordinal)  # only once the caller has finished with this frame
@@ -516,29 +586,41 @@ class _BackgroundStream:
         return [k for k in (self._current - gap, self._current + gap) if k in self._frames]
 
     def _local(
-        self, background: np.ndarray, threshold: np.ndarray, neighbours: list[np.ndarray]
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Where the median background is unreliable, the median of it and the frames ±motion_gap.
+        self, image: np.ndarray, background: np.ndarray, threshold: np.ndarray, neighbours: list[np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """Background, capped threshold, difference, and where the frames ±motion_gap stood in (or None).
 
         Pixels a player keeps crossing have a huge deviation over the key frames, so
         their median is part player, part wall, and a threshold from that deviation
-        would hide a ball flying in front of the player.  There the frames a little
-        before and after stand in (they show the slowly moving player, not the fast
-        ball), with a capped threshold.  Elsewhere the median background stays: a
-        ball hanging at its apex would be its own background in the neighbours.
+        would hide a ball flying in front of the player.  There the median of the
+        frames a little before and after and the background stands in (the frames
+        show the slowly moving player, not the fast ball), with a capped threshold.
+        Elsewhere the median background stays: a ball hanging at its apex would be
+        its own background in the neighbours.  Only the box around the unreliable
+        pixels is recomputed (the player covers a small part of the frame).
         """
         cap = np.float32(self.options.motion_threshold)
         unreliable = threshold > cap
-        if len(neighbours) < 2 or not np.any(unreliable):
-            return background, np.minimum(threshold, cap)
-        nearby = temporal_median([*neighbours, background])
-        local = np.where(unreliable[..., None], nearby, background)
-        return local, np.minimum(threshold, cap)
+        threshold = np.minimum(threshold, cap)
+        difference = _channel_max_difference(image, background)
+        if len(neighbours) < 2:
+            return background, threshold, difference, None
+        left, top, box_width, box_height = cv2.boundingRect(unreliable.view(np.uint8))
+        if box_width == 0 or box_height == 0:
+            return background, threshold, difference, None
+        box = np.s_[top : top + box_height, left : left + box_width]
+        nearby = temporal_median([neighbours[0][box], neighbours[1][box], background[box]])
+        local = background.copy()
+        np.copyto(local[box], nearby, where=unreliable[box][..., None])
+        difference[box] = _channel_max_difference(image[box], local[box])
+        return local, threshold, difference, unreliable
 
-    def small_background(self, model: _BackgroundModel) -> tuple[np.ndarray, np.ndarray]:
-        """Background and per-pixel threshold of the current frame's search image."""
+    def small_difference(
+        self, model: _BackgroundModel, small: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """Background, per-pixel threshold and difference of the current frame's search image."""
         neighbours = [self._smalls[k] for k in self._neighbours()]
-        return self._local(model.small, model.small_threshold, neighbours)
+        return self._local(small, model.small, model.small_threshold, neighbours)
 
     def _is_key(self, ordinal: int) -> bool:
         return ordinal % self.options.key_stride == 0
@@ -557,8 +639,7 @@ class _BackgroundStream:
         small_threshold = self._threshold(deviation, small_noise)
         # Full-resolution noise from a sparse pixel grid (cheap, and the ball covers few of them).
         grid = np.s_[::7, ::7]
-        full_keys = np.stack([self._frames[k].rgb[grid] for k in keys])
-        full_background = np.median(full_keys, axis=0).astype(np.uint8)
+        full_background = temporal_median([self._frames[k].rgb[grid] for k in keys])
         full_noise = _noise_level(_channel_max_difference(self._frames[first].rgb[grid], full_background))
         return _BackgroundModel(keys, small, small_threshold, full_noise)
 
@@ -577,16 +658,16 @@ class _BackgroundStream:
         floor = max(options.min_contrast, options.threshold_sigmas * noise)
         return np.maximum(np.float32(options.threshold_sigmas) * spread, np.float32(floor))
 
-    def full_background(
-        self, model: _BackgroundModel, x0: int, y0: int, x1: int, y1: int
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Median background and per-pixel threshold of a full-resolution region."""
-        crops = np.stack([self._frames[k].rgb[y0:y1, x0:x1] for k in model.keys])
-        background = np.median(crops, axis=0).astype(np.uint8)
-        change = np.abs(crops.astype(np.int16) - background).max(axis=3)
-        deviation = np.median(change, axis=0).astype(np.uint8)
+    def full_difference(
+        self, model: _BackgroundModel, image: np.ndarray, x0: int, y0: int, x1: int, y1: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """Median background, per-pixel threshold and difference of a full-resolution region."""
+        crops = [np.ascontiguousarray(self._frames[k].rgb[y0:y1, x0:x1]) for k in model.keys]
+        background = temporal_median(crops)
+        deviation = temporal_median([_channel_max_difference(crop, background) for crop in crops])
         neighbours = [np.ascontiguousarray(self._frames[k].rgb[y0:y1, x0:x1]) for k in self._neighbours()]
-        return self._local(background, self._threshold(deviation, model.full_noise), neighbours)
+        threshold = self._threshold(deviation, model.full_noise)
+        return self._local(image[y0:y1, x0:x1], background, threshold, neighbours)
 
     def _evict(self, done: int) -> None:
         # Keep key frames a window back (they feed later medians) and everything not yet served.
@@ -610,19 +691,39 @@ def _channel_max_difference(image: np.ndarray, background: np.ndarray) -> np.nda
     return cv2.max(cv2.max(blue, green), red)
 
 
+@functools.cache
+def _median_network(count: int) -> tuple[tuple[int, bool, bool], ...]:
+    """The comparators of an odd-even transposition sort that the middle output depends on.
+
+    Each is ``(i, keep_low, keep_high)`` on wires i and i + 1, in order.  Walking the
+    network backwards from the middle wire keeps only comparators whose outputs are
+    still needed, and of those only the outputs needed (a lone ``min`` or ``max``): for
+    the 11 key frames of a background that is a quarter fewer image operations than the sort.
+    """
+    needed = [False] * count
+    needed[count // 2] = True
+    kept: list[tuple[int, bool, bool]] = []
+    for round_index in reversed(range(count)):
+        for i in reversed(range(round_index % 2, count - 1, 2)):
+            keep_low, keep_high = needed[i], needed[i + 1]
+            if keep_low or keep_high:
+                kept.append((i, keep_low, keep_high))
+                needed[i] = needed[i + 1] = True
+    return tuple(reversed(kept))
+
+
 def temporal_median(images: list[np.ndarray]) -> np.ndarray:
     """Per-pixel median of an odd number of same-shaped uint8 images.
 
-    An odd-even transposition sorting network of ``cv2.min``/``cv2.max`` (SIMD over
-    the whole image) is ~10× faster than ``np.median`` along a stacked axis.
+    A sorting network of ``cv2.min``/``cv2.max`` (SIMD over the whole image), pruned
+    to what the median needs, is ~10× faster than ``np.median`` along a stacked axis.
     """
     if len(images) % 2 == 0:
         raise ValueError("temporal_median needs an odd number of images")
     shape = images[0].shape
     rows = [np.ascontiguousarray(image).reshape(shape[0], -1) for image in images]
-    count = len(rows)
-    for round_index in range(count):
-        for i in range(round_index % 2, count - 1, 2):
-            low, high = cv2.min(rows[i], rows[i + 1]), cv2.max(rows[i], rows[i + 1])
-            rows[i], rows[i + 1] = low, high
-    return rows[count // 2].reshape(shape)
+    for i, keep_low, keep_high in _median_network(len(rows)):
+        low = cv2.min(rows[i], rows[i + 1]) if keep_low else rows[i]
+        high = cv2.max(rows[i], rows[i + 1]) if keep_high else rows[i + 1]
+        rows[i], rows[i + 1] = low, high
+    return rows[len(rows) // 2].reshape(shape)

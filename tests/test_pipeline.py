@@ -1,0 +1,76 @@
+"""``track_recording``: decoding ahead on threads gives the same frames and tracks, stage times, errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fmograph.errors import InputError
+from fmograph.io.recording import read_recording
+from fmograph.pipeline import prefetched_frames, track_recording
+
+
+@pytest.fixture(scope="module")
+def recording_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from fmograph.sim.render import render_recording
+    from fmograph.sim.scenarios import make_scenario
+
+    folder = tmp_path_factory.mktemp("pipeline") / "rec"
+    render_recording(make_scenario("4", 0, fps=60.0, resolution="vga", duration=0.5), folder, seed=0)
+    return folder
+
+
+def test_prefetched_frames_are_the_recordings_frames(recording_folder: Path) -> None:
+    recording = read_recording(recording_folder)
+    expected = list(recording.frames())
+    for ahead, workers in ((1, 1), (4, 2), (100, 3)):
+        got = list(prefetched_frames(recording, ahead=ahead, depth_workers=workers))
+        assert [f.index for f in got] == [f.index for f in expected]
+        for mine, theirs in zip(got, expected, strict=True):
+            assert mine.t == theirs.t and mine.depth_index == theirs.depth_index
+            assert np.array_equal(mine.rgb, theirs.rgb)
+            assert np.array_equal(mine.depth, theirs.depth, equal_nan=True)
+
+
+def test_stopping_early_closes_the_decoders(recording_folder: Path) -> None:
+    frames = prefetched_frames(read_recording(recording_folder), ahead=3)
+    assert next(frames).index == 0
+    frames.close()  # must not hang on the threads still decoding ahead
+    with pytest.raises(StopIteration):
+        next(frames)
+
+
+def test_track_with_and_without_decoding_ahead_agree(recording_folder: Path, tmp_path: Path) -> None:
+    (tmp_path / "a").mkdir()
+    ahead = track_recording(recording_folder, out=tmp_path / "a" / "track.csv")
+    inline = track_recording(recording_folder, decode_ahead=0)
+    assert ahead.frames == inline.frames == len(read_recording(recording_folder))
+    assert np.array_equal(ahead.detections.u, inline.detections.u)
+    assert np.array_equal(ahead.detections.depth, inline.detections.depth, equal_nan=True)
+    assert np.allclose(ahead.track.position, inline.track.position, equal_nan=True)
+    assert (tmp_path / "a" / "track.csv").is_file() and (tmp_path / "a" / "detections.csv").is_file()
+    seconds = ahead.seconds
+    assert set(seconds) == {"read", "detect", "depth", "smooth", "write", "total"}
+    assert all(value >= 0.0 for value in seconds.values())
+    assert 0.0 < seconds["depth"] <= seconds["detect"]
+    parts = seconds["read"] + seconds["detect"] + seconds["smooth"] + seconds["write"]
+    assert parts == pytest.approx(seconds["total"], rel=1e-6)
+
+
+def test_a_broken_depth_image_is_an_input_error(recording_folder: Path, tmp_path: Path) -> None:
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(recording_folder, broken)
+    (broken / "depth" / "000005.png").write_bytes(b"not a png")
+    recording = read_recording(broken)
+    frames = prefetched_frames(recording, ahead=4)
+    indices = []
+    with pytest.raises(InputError, match="depth"):
+        for frame in frames:
+            indices.append(frame.index)
+    assert indices == [0, 1, 2, 3, 4]  # the frames before the broken one still arrive
+    with pytest.raises(InputError, match="depth"):
+        track_recording(broken)
