@@ -281,13 +281,16 @@ def run_filter(
             if confirmed
             else None
         )
-        # The tentative takes over when the track has lost the ball for a while, or when it
-        # explains more of the recent frames than the track does (a track kept alive by a
-        # stray association now and then is not healthy).
+        # The tentative takes over when the track has lost the ball for a while, or when the
+        # track is missing now and the tentative explains more of the recent frames than it does
+        # (a track kept alive by a stray association now and then is not healthy).
         if best is not None and (
             track is None
             or t - track.last_hit_time >= switch_after
-            or best.hits_in_last(options.confirm_window) > track.hits_in_last(options.confirm_window)
+            or (
+                track.association[-2:] == [-1, -1]
+                and best.hits_in_last(options.confirm_window) > track.hits_in_last(options.confirm_window)
+            )
         ):
             if track is not None:
                 segments.append(_finish(track))
