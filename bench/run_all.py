@@ -24,6 +24,7 @@ BENCHES: list[tuple[str, list[str], list[str]]] = [
     ("bench_rk4_accuracy.py", [], []),
     ("bench_render.py", ["--repeats", "3"], ["--repeats", "1"]),
     ("bench_batch.py", ["--seeds", "10"], ["--seeds", "2", "--scenarios", "1,rally"]),
+    ("bench_robustness.py", [], ["--seeds", "2", "--scenarios", "1,rally"]),
     ("bench_speed.py", [], ["--minutes", "0.5"]),
     ("bench_online.py", [], ["--seeds", "1", "--minutes", "1", "--latency-seconds", "10"]),
     ("bench_detect.py", [], []),
