@@ -12,7 +12,8 @@ from fmograph.model import Detections
 from fmograph.reference import track_reference
 from fmograph.sim.noise import NoiseParams, depth_sigma
 from fmograph.smoother import smooth
-from fmograph.smoother.batch import Oracle, smooth_batch
+from fmograph.smoother.batch import Oracle, one_ball_per_frame, smooth_batch
+from fmograph.smoother.filter import FilteredSegment
 
 
 def _ade(track, shot) -> float:
@@ -140,3 +141,29 @@ def test_empty_detections_give_an_empty_track(corner_shot) -> None:
     track = smooth_batch(Detections.empty(), shot.scene)
     assert len(track) == 0
     assert track.verdicts is not None and track.verdicts.accepted.size == 0
+
+
+def _segment(first: int, last: int) -> FilteredSegment:
+    frames = np.arange(first, last + 1)
+    k = frames.size
+    return FilteredSegment(
+        frame=frames,
+        t=frames / 60.0,
+        state=np.tile(np.arange(6.0), (k, 1)) + frames[:, None],
+        covariance=np.repeat(np.eye(6)[None], k, 0),
+        association=np.arange(k),
+        depth_used=np.zeros(k, bool),
+        bounce_plane=np.full(k, -1),
+        junctions=((k - 4, k - 3),) if k > 6 else (),
+    )
+
+
+def test_one_ball_per_frame_trims_or_drops_overlapping_tracks() -> None:
+    long, overlapping, mostly_inside = _segment(0, 40), _segment(37, 60), _segment(55, 62)
+    kept = one_ball_per_frame([overlapping, long, mostly_inside])
+    assert [(int(s.frame[0]), int(s.frame[-1])) for s in kept] == [(0, 40), (41, 60)]
+    tail = kept[1]
+    np.testing.assert_array_equal(tail.state[:, 0], np.arange(41, 61))
+    # The tail's junction keeps pointing at the same frames.
+    (first, last), = tail.junctions
+    assert tail.frame[first] == 57 and tail.frame[last] == 58

@@ -89,6 +89,7 @@ def smooth_batch(
         lambda x, P, dt: predict(model, ctx.surfaces, x, P, dt, options),
         ctx.surfaces.planes,
     )
+    segments = one_ball_per_frame(segments)
 
     n_rows = len(detections)
     accepted = np.zeros(n_rows, dtype=bool)
@@ -225,6 +226,43 @@ def join_segments(
             bounce_fill=bounce_fill,
         )
     return joined
+
+
+def one_ball_per_frame(segments: list[FilteredSegment]) -> list[FilteredSegment]:
+    """Resolve tracks that overlap in time: at most one of them is the ball in any frame.
+
+    Overlaps come from a tentative's history when it takes over (its first frames precede the
+    switch).  The later track gives up the frames the earlier one holds; a track left with
+    fewer than half of its frames is dropped whole (its detections stay rejected).
+    """
+    kept: list[FilteredSegment] = []
+    for segment in sorted(segments, key=lambda s: int(s.frame[0])):
+        if kept and segment.frame[0] <= kept[-1].frame[-1]:
+            start = int(np.searchsorted(segment.frame, kept[-1].frame[-1], side="right"))
+            if start >= 0.5 * len(segment.frame) or len(segment.frame) - start < 2:
+                continue
+            segment = _tail(segment, start)
+        kept.append(segment)
+    return kept
+
+
+def _tail(segment: FilteredSegment, start: int) -> FilteredSegment:
+    """The segment from state ``start`` on."""
+    junctions = tuple((a - start, b - start) for a, b in segment.junctions if a >= start)
+    bounce_fill = None
+    if segment.bounce_fill is not None:
+        bounce_fill = (segment.bounce_fill[0][start:], segment.bounce_fill[1][start:])
+    return FilteredSegment(
+        frame=segment.frame[start:],
+        t=segment.t[start:],
+        state=segment.state[start:],
+        covariance=segment.covariance[start:],
+        association=segment.association[start:],
+        depth_used=segment.depth_used[start:],
+        bounce_plane=segment.bounce_plane[start:],
+        junctions=junctions,
+        bounce_fill=bounce_fill,
+    )
 
 
 def _bounce_filled(
