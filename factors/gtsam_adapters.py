@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
-from functools import partial
+from functools import lru_cache, partial
 
 import gtsam
 import numpy as np
@@ -49,6 +49,41 @@ class _DragModels:
         return model
 
 
+class _Memoised:
+    """An error function that re-uses its last result while its variables have not moved.
+
+    ISAM2 re-linearises every factor of a window when it re-eliminates most of it, nearly all
+    at the very points they were last linearised at; each is a Python callback re-running the
+    RK4 propagation with its Jacobians (~40 µs).  A repeat costs a few µs.
+    """
+
+    __slots__ = ("_error", "_latest")
+
+    def __init__(self, error: Callable[[gtsam.CustomFactor, gtsam.Values, JacobianList], np.ndarray]) -> None:
+        self._error = error
+        # (the variables' bytes, residual, Jacobians): one tuple, swapped whole.
+        self._latest: tuple[bytes, np.ndarray, list[np.ndarray]] | None = None
+
+    def __call__(self, this: gtsam.CustomFactor, values: gtsam.Values, jacobians: JacobianList) -> np.ndarray:
+        keys = this.keys()
+        stamp = b"".join(values.atVector(key).tobytes() for key in keys)
+        latest = self._latest
+        if latest is None or latest[0] != stamp:
+            derivatives: list[np.ndarray] = [np.empty(0)] * len(keys)  # each filled by the error
+            latest = (stamp, self._error(this, values, derivatives), derivatives)
+            self._latest = latest
+        if jacobians is not None:
+            for index, derivative in enumerate(latest[2]):
+                jacobians[index] = derivative
+        return latest[1]
+
+
+def _custom(
+    noise: gtsam.noiseModel.Base, keys: list[int], error: Callable[..., np.ndarray], memoise: bool
+) -> gtsam.CustomFactor:
+    return gtsam.CustomFactor(noise, keys, _Memoised(error) if memoise else error)
+
+
 def motion_factor(
     key_i: int,
     key_j: int,
@@ -57,17 +92,19 @@ def motion_factor(
     noise: gtsam.noiseModel.Base | None = None,
     *,
     key_drag: int | None = None,
+    memoise: bool = False,
 ) -> gtsam.CustomFactor:
     """Ballistic motion from state i to state j over dt: r = x_j − propagate(x_i, dt).
 
     ``noise`` defaults to Gaussian.Covariance(model.Q(dt)); with ``key_drag`` the drag is read
-    from that Vector1 variable instead of ``model.drag``.
+    from that Vector1 variable instead of ``model.drag``; ``memoise`` re-uses the last
+    linearisation while the variables stay put (for incremental smoothers, see ``_Memoised``).
     """
     if noise is None:
         noise = _process_noise(model, dt)
     keys = [key_i, key_j] if key_drag is None else [key_i, key_j, key_drag]
     drag_models = None if key_drag is None else _DragModels(model)
-    return gtsam.CustomFactor(noise, keys, partial(_motion_error, model, float(dt), drag_models))
+    return _custom(noise, keys, partial(_motion_error, model, float(dt), drag_models), memoise)
 
 
 def bounce_factor(
@@ -80,12 +117,12 @@ def bounce_factor(
     noise: gtsam.noiseModel.Base,
     *,
     key_drag: int | None = None,
+    memoise: bool = False,
 ) -> gtsam.CustomFactor:
     """A bounce on ``plane`` between states i and j; the surface variable is [restitution, friction]."""
     keys = [key_i, key_j, key_surface] if key_drag is None else [key_i, key_j, key_surface, key_drag]
     drag_models = None if key_drag is None else _DragModels(model)
-    error = partial(_bounce_error, model, float(dt), plane, drag_models)
-    return gtsam.CustomFactor(noise, keys, error)
+    return _custom(noise, keys, partial(_bounce_error, model, float(dt), plane, drag_models), memoise)
 
 
 def hit_factor(key_i: int, key_j: int, dt: float, sigma: float) -> gtsam.CustomFactor:
@@ -101,11 +138,12 @@ def pixel_depth_factor(
     sigmas: np.ndarray,
     robust: str | None = None,
     robust_k: float | None = None,
+    memoise: bool = False,
 ) -> gtsam.CustomFactor:
     """A detection [u, v, surface depth] of the state under ``key`` (σ in px, px, m)."""
     observed = _vector(measured, 3, "measured")
     noise = measurement_noise(sigmas, 3, robust, robust_k)
-    return gtsam.CustomFactor(noise, [key], partial(_camera_error, pixel_depth_residual, rig, observed))
+    return _custom(noise, [key], partial(_camera_error, pixel_depth_residual, rig, observed), memoise)
 
 
 def pixel_factor(
@@ -115,11 +153,12 @@ def pixel_factor(
     sigmas: np.ndarray,
     robust: str | None = None,
     robust_k: float | None = None,
+    memoise: bool = False,
 ) -> gtsam.CustomFactor:
     """A detection [u, v] without depth."""
     observed = _vector(measured, 2, "measured")
     noise = measurement_noise(sigmas, 2, robust, robust_k)
-    return gtsam.CustomFactor(noise, [key], partial(_camera_error, pixel_residual, rig, observed))
+    return _custom(noise, [key], partial(_camera_error, pixel_residual, rig, observed), memoise)
 
 
 def state_prior(key: int, mean: np.ndarray, covariance: np.ndarray) -> gtsam.PriorFactorVector:
@@ -154,7 +193,16 @@ def measurement_noise(
 def _process_noise(model: BallisticModel, dt: float) -> gtsam.noiseModel.Base:
     if dt == 0:
         raise ValueError("a motion factor over dt = 0 has no process noise: pass noise explicitly")
-    return gtsam.noiseModel.Gaussian.Covariance(model.Q(float(dt)))
+    return _process_noise_model(float(model.accel_psd), float(dt))
+
+
+@lru_cache(maxsize=64)
+def _process_noise_model(accel_psd: float, dt: float) -> gtsam.noiseModel.Base:
+    # Q depends on the spectral density and dt only, and building the noise model (a Cholesky
+    # factor) costs more than a motion factor's linearisation: the intervals of one frame
+    # period share it.
+    covariance = BallisticModel(gravity=np.zeros(3), accel_psd=accel_psd).Q(dt)
+    return gtsam.noiseModel.Gaussian.Covariance(covariance)
 
 
 def _vector(values: np.ndarray, dim: int, name: str) -> np.ndarray:

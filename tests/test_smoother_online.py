@@ -344,7 +344,6 @@ def test_memoised_factors_linearise_as_the_adapters_and_follow_moved_values() ->
 
     from factors import gtsam_adapters as adapters
     from factors.bounce import ContactPlane
-    from fmograph.smoother import online_factors
     from fmograph.smoother.setup import ballistic_model, pinhole_rig
 
     scene = make_floor_scene()
@@ -355,21 +354,15 @@ def test_memoised_factors_linearise_as_the_adapters_and_follow_moved_values() ->
     bounce_noise = gtsam.noiseModel.Gaussian.Covariance(model.Q(dt) + 0.01 * np.eye(6))
     pixel_depth, sigmas = np.array([700.0, 380.0, 4.9]), np.array([1.5, 1.5, 0.05])
     surface = gtsam.symbol("s", 0)
-    pairs = [
-        (online_factors.motion_factor(1, 2, model, dt), adapters.motion_factor(1, 2, model, dt)),
-        (
-            online_factors.bounce_factor(1, 2, surface, model, dt, plane, bounce_noise),
-            adapters.bounce_factor(1, 2, surface, model, dt, plane, bounce_noise),
+    factories = [
+        lambda memoise: adapters.motion_factor(1, 2, model, dt, memoise=memoise),
+        lambda memoise: adapters.bounce_factor(
+            1, 2, surface, model, dt, plane, bounce_noise, memoise=memoise
         ),
-        (
-            online_factors.camera_factor(2, rig, pixel_depth, sigmas),
-            adapters.pixel_depth_factor(2, rig, pixel_depth, sigmas),
-        ),
-        (
-            online_factors.camera_factor(2, rig, pixel_depth[:2], sigmas[:2]),
-            adapters.pixel_factor(2, rig, pixel_depth[:2], sigmas[:2]),
-        ),
+        lambda memoise: adapters.pixel_depth_factor(2, rig, pixel_depth, sigmas, memoise=memoise),
+        lambda memoise: adapters.pixel_factor(2, rig, pixel_depth[:2], sigmas[:2], memoise=memoise),
     ]
+    pairs = [(factory(True), factory(False)) for factory in factories]
     start = np.array([0.3, 1.0, 5.0, 2.0, 6.0, 1.0])  # reaches the floor within dt
     for shift in (0.0, 0.0, 0.02, -0.05):  # repeats (memo hits), then moved values
         values = gtsam.Values()

@@ -2,8 +2,8 @@
 
 Variables: one state ``[p, v]`` per frame (key = frame number, timestamp = frame time) and one
 ``[restitution, friction]`` per plane the track bounces on (timestamp = its latest bounce).
-Factors: those of :mod:`factors.gtsam_adapters` (through :mod:`online_factors`, which memoises
-their linearisation) — a motion factor per interval, or a bounce factor where the filter's
+Factors: those of :mod:`factors.gtsam_adapters`, memoised (their linearisation is re-used while
+their variables stay put) — a motion factor per interval, or a bounce factor where the filter's
 prediction meets a plane, and a pixel(+depth) factor per accepted detection.
 No robust kernels: candidates are gated before they enter (:mod:`fmograph.smoother.gating`).
 
@@ -24,11 +24,10 @@ import gtsam
 import numpy as np
 
 from factors.bounce import contact_time
-from factors.gtsam_adapters import state_prior
+from factors.gtsam_adapters import bounce_factor, motion_factor, pixel_depth_factor, pixel_factor, state_prior
 from factors.motion import BallisticModel
 from fmograph.model import BounceEvent
 from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise, first_contact, predict
-from fmograph.smoother.online_factors import bounce_factor, camera_factor, motion_factor
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import PinholeRig
 
@@ -379,7 +378,9 @@ class TrackWindow:
         self._intervals[interval.key] = interval
         if interval.plane == NO_PLANE:
             batch.slots.append((interval, batch.graph.size()))
-            batch.graph.add(motion_factor(interval.previous, interval.key, context.model, interval.dt))
+            batch.graph.add(
+                motion_factor(interval.previous, interval.key, context.model, interval.dt, memoise=True)
+            )
             return
         surface = self._surface(batch, interval.plane, t)  # may add the surface's prior to the graph
         noise = context.model.Q(interval.dt).copy()
@@ -394,6 +395,7 @@ class TrackWindow:
             interval.dt,
             context.surfaces.planes[interval.plane],
             gtsam.noiseModel.Gaussian.Covariance(noise),
+            memoise=True,
         )
         batch.slots.append((interval, batch.graph.size()))
         batch.graph.add(factor)
@@ -435,10 +437,11 @@ class TrackWindow:
         if observation.depth_used:
             measured = np.array([observation.uv[0], observation.uv[1], observation.depth])
             sigmas = np.array([observation.pixel_sigma, observation.pixel_sigma, observation.depth_sigma])
-            batch.graph.add(camera_factor(frame, rig, measured, sigmas))
+            batch.graph.add(pixel_depth_factor(frame, rig, measured, sigmas, memoise=True))
         else:
             sigmas = np.array([observation.pixel_sigma, observation.pixel_sigma])
-            batch.graph.add(camera_factor(frame, rig, np.asarray(observation.uv, dtype=float), sigmas))
+            uv = np.asarray(observation.uv, dtype=float)
+            batch.graph.add(pixel_factor(frame, rig, uv, sigmas, memoise=True))
 
     def _revise_bounces(self) -> None:
         """Re-decide the last few intervals from the smoothed states, as the batch schedule does.
