@@ -488,8 +488,8 @@ def _repair_heads(
     it down, and the first states can be metres off (under a confidently small covariance)
     while the later ones are right.  The graph, started there, can settle in that wrong basin.
     So each piece's head is also started from later states propagated backwards in time
-    (ballistic motion reversed: velocity negated, drag negated, bounces elastic), each start is
-    solved on the head's window alone, and the best by truncated χ² is spliced in.
+    (``_propagated``), each start is solved on the head's window alone, and the best by
+    truncated χ² is spliced in.
     """
     states = states.copy()
     starts = [0, *(last + 1 for _, last in segment.junctions)]
@@ -525,15 +525,19 @@ def _with_hits(problem: SegmentProblem, solution: SegmentSolution, plan: _HitPla
         problem, plan.states, plan.kinds, initial_planes=plan.planes, keep_initial_planes=True,
         with_covariance=False,
     )
-    penalty = _hit_penalty(problem)
-    before = _truncated_cost(problem, solution) + penalty * np.sum(solution.kinds == HIT)
-    after = _truncated_cost(problem, trial) + penalty * np.sum(trial.kinds == HIT)
-    return trial if after <= before else solution
+    return trial if _scored(problem, trial)[0] <= _scored(problem, solution)[0] else solution
 
 
 def _hit_penalty(problem: SegmentProblem) -> float:
-    """A hit frees three velocity parameters: the BIC charge, as in the hit search."""
+    """A hit frees three velocity parameters: the BIC charge."""
     return 3.0 * np.log(max(int(problem.meas_state.size), 2))
+
+
+def _scored(problem: SegmentProblem, solution: SegmentSolution) -> tuple[float, float]:
+    """(truncated χ² with each hit charged its BIC penalty, the truncated χ² alone): how starts and
+    hit schedules are compared."""
+    cost = _truncated_cost(problem, solution)
+    return cost + _hit_penalty(problem) * float(np.sum(solution.kinds == HIT)), cost
 
 
 CONSISTENT_COST = 1.0
@@ -541,9 +545,9 @@ CONSISTENT_COST = 1.0
 consistent with the noise model: the other starts are not tried."""
 
 
-def _consistent(problem: SegmentProblem, solution: SegmentSolution) -> bool:
+def _consistent(problem: SegmentProblem, truncated_cost: float) -> bool:
     expected = 2 * problem.meas_state.size + int(np.sum(problem.meas_has_depth))
-    return _truncated_cost(problem, solution) <= CONSISTENT_COST * expected
+    return truncated_cost <= CONSISTENT_COST * expected
 
 
 def _robust_pass(
@@ -590,16 +594,15 @@ def _robust_pass(
         # The other reading of each junction: a bounce the filter missed, no hit.
         fill_states, fill_planes = segment.bounce_fill
         starts.append((fill_states, np.zeros_like(kinds), fill_planes[1:], True))
-    penalty = _hit_penalty(problem)
-    robust, score = None, np.inf
+    robust, score, robust_cost = None, np.inf, np.inf
     for x, k, planes, keep in starts:
         candidate = solve_segment(
             problem, x, k, initial_planes=planes, keep_initial_planes=keep, with_covariance=False
         )
-        candidate_score = _truncated_cost(problem, candidate) + penalty * np.sum(candidate.kinds == HIT)
+        candidate_score, candidate_cost = _scored(problem, candidate)
         if candidate_score < score:
-            robust, score = candidate, candidate_score
-        if _consistent(problem, robust):
+            robust, score, robust_cost = candidate, candidate_score, candidate_cost
+        if _consistent(problem, robust_cost):
             break
     if np.sum(all_depth) < 5:
         origin = np.asarray(ctx.scene.translation)
@@ -609,8 +612,7 @@ def _robust_pass(
             scaled[:, 3:] *= scale
             hits = np.where(robust.kinds == HIT, HIT, 0)
             alternative = solve_segment(problem, scaled, hits, with_covariance=False)
-            alternative_score = _truncated_cost(problem, alternative)
-            alternative_score += penalty * np.sum(alternative.kinds == HIT)
+            alternative_score, _ = _scored(problem, alternative)
             if alternative_score < score:
                 robust, score = alternative, alternative_score
     return robust, problem, all_depth, score
@@ -907,7 +909,7 @@ def _place_junction_hits(
     (local window solves); drop it where no hit beats the BIC penalty."""
     plan = _HitPlan.start(solution)
     kinds = plan.kinds
-    penalty = 3.0 * np.log(max(int(problem.meas_state.size), 2))
+    penalty = _hit_penalty(problem)
     for first, last in junctions:
         kinds[first : last + 1] = np.where(kinds[first : last + 1] == HIT, 0, kinds[first : last + 1])
         a = max(0, first - HIT_WINDOW_FRAMES)
@@ -957,8 +959,7 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan
     plan = _HitPlan.start(solution)
     kinds = plan.kinds
     kinds[kinds == BOUNCE] = 0
-    measurement_count = max(int(problem.meas_state.size), 2)
-    penalty = 3.0 * np.log(measurement_count)
+    penalty = _hit_penalty(problem)
     blocked = np.zeros(kinds.shape, dtype=bool)
     for tested, peak in enumerate(_hit_candidates(problem, solution)):
         if tested >= 40:

@@ -36,6 +36,8 @@ diagonal ~1e5 at 60 fps, so an absolute λ would start orders of magnitude too s
 MAX_POSITION_STEP = 3.0
 """Metres: the largest position change one LM step may make (else the damping grows)."""
 SCHEDULE_COST_GROWTH = 1.5
+"""A step whose new bounce schedule raises the cost more than this factor is taken under the old
+schedule instead: such a rise is a step into another basin, not progress."""
 
 
 @dataclass(frozen=True)
@@ -683,8 +685,8 @@ def solve_segment(
                 f"changed {schedule_changed} step {np.max(np.abs(step)):.2e}"
             )
         # A changed bounce schedule changes the cost function itself, so a higher cost may still
-        # be progress — but not a multiple of it, which is a step into another basin.
-        if new_lin.cost <= lin.cost or (schedule_changed and new_lin.cost <= SCHEDULE_COST_GROWTH * lin.cost):
+        # be progress (the fallback above has already refused a multiple of it).
+        if new_lin.cost <= lin.cost or schedule_changed:
             relative = (lin.cost - new_lin.cost) / max(lin.cost, 1e-12)
             step_size = float(np.max(np.abs(step))) if step.size else 0.0
             states, surface, drag, kinds_now, planes, lin = (
