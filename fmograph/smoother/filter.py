@@ -89,22 +89,36 @@ def predict(
         x_new, F, _ = model.propagate_with_jacobians(x[None, :], dt)
         F = F[0]
         Q = model.Q(dt)
+        x_new = x_new[0]
     else:
-        x_new, F, F_e, F_mu, _ = propagate_bounce_with_jacobians(
-            model,
-            x[None, :],
-            np.array([dt]),
-            surfaces.planes[plane],
-            surfaces.restitution[plane],
-            surfaces.friction[plane],
-        )
-        F = F[0]
-        Q = model.Q(dt).copy()
-        Q[3:, 3:] += bounce_noise(float(np.linalg.norm(x[3:])), options) * np.eye(3)
-        Q += options.restitution_sigma**2 * np.outer(F_e[0], F_e[0])
-        Q += options.friction_sigma**2 * np.outer(F_mu[0], F_mu[0])
+        x_new, F, Q = bounce_transition(model, surfaces, x, dt, plane, options)
     P_new = F @ P @ F.T + Q
-    return x_new[0], 0.5 * (P_new + P_new.T), plane
+    return x_new, 0.5 * (P_new + P_new.T), plane
+
+
+def bounce_transition(
+    model: BallisticModel,
+    surfaces: Surfaces,
+    x: np.ndarray,
+    dt: float,
+    plane: int,
+    options: SmootherOptions,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One step of ``dt`` through a bounce on ``plane``: (next state, its Jacobian, the step's
+    process noise — the motion's, the bounce's velocity noise and the surface parameters' σ)."""
+    x_new, F, F_e, F_mu, _ = propagate_bounce_with_jacobians(
+        model,
+        x[None, :],
+        np.array([dt]),
+        surfaces.planes[plane],
+        surfaces.restitution[plane],
+        surfaces.friction[plane],
+    )
+    Q = model.Q(dt).copy()
+    Q[3:, 3:] += bounce_noise(float(np.linalg.norm(x[3:])), options) * np.eye(3)
+    Q += options.restitution_sigma**2 * np.outer(F_e[0], F_e[0])
+    Q += options.friction_sigma**2 * np.outer(F_mu[0], F_mu[0])
+    return x_new[0], F[0], Q
 
 
 @dataclass

@@ -17,9 +17,8 @@ import numpy as np
 
 from factors import _single
 from factors._batch import single_substep_count
-from factors.bounce import propagate_bounce_with_jacobians
 from factors.motion import BallisticModel
-from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise, first_contact
+from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_transition, first_contact
 from fmograph.smoother.forecast import Forecast
 from fmograph.smoother.options import SmootherOptions
 
@@ -110,16 +109,7 @@ class FastForecaster:
 
     def _bounce_step(self, x: np.ndarray, dt: float, plane: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """predict's bounce branch: (state after dt, its Jacobian, the step's process noise)."""
-        surfaces, options = self.surfaces, self.options
-        x_new, F, F_e, F_mu, _ = propagate_bounce_with_jacobians(
-            self.model, x[None, :], np.array([dt]), surfaces.planes[plane],
-            surfaces.restitution[plane], surfaces.friction[plane],
-        )  # fmt: skip
-        Q = self.model.Q(dt).copy()
-        Q[3:, 3:] += bounce_noise(float(np.linalg.norm(x[3:])), options) * np.eye(3)
-        Q += options.restitution_sigma**2 * np.outer(F_e[0], F_e[0])
-        Q += options.friction_sigma**2 * np.outer(F_mu[0], F_mu[0])
-        return x_new[0], F[0], Q
+        return bounce_transition(self.model, self.surfaces, x, dt, plane, self.options)
 
     def _crossing_steps(self, nodes: list[list[float]], substeps: int) -> list[tuple[int, list[int]]]:
         """(step from 0, planes) for the steps whose RK4 nodes go from in front of a plane to
