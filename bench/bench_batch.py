@@ -33,14 +33,8 @@ CUTS_PER_RUN = 3
 
 
 def shot_truth(shot: SimulatedShot) -> Truth:
-    flight = shot.flight
-    return Truth(
-        frame=np.arange(len(flight)),
-        t=flight.t,
-        position=flight.position,
-        velocity=flight.velocity,
-        visible=shot.in_view,
-    )
+    """The flight as truth, visible wherever the ball is in the camera's view."""
+    return shot.flight.truth(visible=shot.in_view)
 
 
 def oracle_for(shot: SimulatedShot, labels: DetectionLabels) -> Oracle:

@@ -58,8 +58,7 @@ def rally_detections(seed: int) -> Detections:
 
 
 def shot_truth(shot: SimulatedShot) -> Truth:
-    flight = shot.flight
-    return Truth(frame=np.arange(len(flight)), t=flight.t, position=flight.position, velocity=flight.velocity)
+    return shot.flight.truth()
 
 
 def rally_stream(seconds: float, first_seed: int = 0) -> Iterator[tuple[int, float, Detections]]:

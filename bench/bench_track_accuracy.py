@@ -30,7 +30,7 @@ import numpy as np
 
 from fmograph.camera import project, surface_depth
 from fmograph.metrics import ade
-from fmograph.model import Detections, Truth
+from fmograph.model import Detections
 from fmograph.pipeline import track_recording
 from fmograph.sim.noise import NoiseParams, detections_from_truth
 from fmograph.sim.render import render_recording
@@ -65,12 +65,6 @@ class Row:
         return self.ade_track_cm / self.ade_noise_cm
 
 
-def shot_truth(shot: SimulatedShot) -> Truth:
-    flight = shot.flight
-    return Truth(frame=np.arange(len(flight)), t=flight.t, position=flight.position,
-                 velocity=flight.velocity, visible=shot.in_view)  # fmt: skip
-
-
 def detection_stats(detections: Detections, shot: SimulatedShot, is_true: np.ndarray) -> DetectionStats:
     frames = np.clip(detections.frame, 0, len(shot.flight) - 1)
     true_depth = surface_depth(shot.scene, shot.flight.position)[frames]
@@ -96,7 +90,7 @@ def near_truth(detections: Detections, shot: SimulatedShot) -> np.ndarray:
 def run_one(scenario: str, seed: int, detector: str) -> Row:
     started = time.perf_counter()
     shot = make_scenario(scenario, seed, resolution="720p")
-    truth = shot_truth(shot)
+    truth = shot.flight.truth(visible=shot.in_view)
     noise, labels = detections_from_truth(shot, seed=seed)
     ade_noise = ade(smooth(noise, shot.scene), truth)
     sensor_noise, _ = detections_from_truth(shot, NoiseParams(depth_dropout="sensor"), seed=seed)

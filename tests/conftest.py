@@ -130,9 +130,7 @@ def simulated_case(
 
 
 def shot_truth(shot: SimulatedShot) -> Truth:
-    flight = shot.flight
-    return Truth(frame=np.arange(len(flight)), t=flight.t, position=flight.position, velocity=flight.velocity,
-                 visible=shot.in_view)
+    return shot.flight.truth(visible=shot.in_view)
 
 
 @pytest.fixture(scope="session")
