@@ -395,17 +395,43 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
     planes, states = robust.planes, robust.states
     association, depth_used, *_ = _reassociate(ctx, segment, robust, association, all_depth)
     association, depth_used = _verify_ends(ctx, segment, association, depth_used, robust)
-    solution = robust
+    solution, previous = robust, None
     for _ in range(options.max_outer_iterations):
         problem = _problem(ctx, segment, association, depth_used)
         solution = solve_segment(problem, states, kinds, initial_planes=planes)
+        if previous is not None and _regressed(ctx, segment, previous, (solution, association, depth_used)):
+            solution, association, depth_used = previous
+            break
         states, planes = solution.states, solution.planes
         new_association, new_depth, *_ = _reassociate(ctx, segment, solution, association, depth_used)
         if np.array_equal(new_association, association) and np.array_equal(new_depth, depth_used):
             break
+        previous = (solution, association, depth_used)
         association, depth_used = new_association, new_depth
     _, _, index, distance2, reason = _reassociate(ctx, segment, solution, association, depth_used)
     return _SegmentResult(solution, association, depth_used, index, distance2, reason)
+
+
+def _regressed(
+    ctx: _Context,
+    segment: FilteredSegment,
+    before: tuple[SegmentSolution, np.ndarray, np.ndarray],
+    after: tuple[SegmentSolution, np.ndarray, np.ndarray],
+) -> bool:
+    """Whether a re-association made the track worse: both solutions scored on the union of their
+    measurements by the truncated χ² (a measurement one of them leaves out costs it the gate).
+
+    The gates are linearised at the smoothed state; where that state is far off and uncertain
+    (a ball close to the camera, a long gap) they can admit a candidate the re-solve then
+    chases into another basin.
+    """
+    (old, old_association, old_depth), (new, new_association, new_depth) = before, after
+    union = np.where(new_association >= 0, new_association, old_association)
+    union_depth = np.where(new_association >= 0, new_depth, old_depth) | (
+        (new_association < 0) & old_depth
+    )
+    problem = _problem(ctx, segment, union, union_depth.astype(bool))
+    return _scored(problem, new)[0] > _scored(problem, old)[0]
 
 
 HEAD_WINDOW_FRAMES = 40
@@ -581,6 +607,10 @@ def _robust_pass(
     if depth_start is not None:
         starts += [(depth_start, kinds, seed_planes, True), (depth_start, kinds, None, False)]
     if segment.junctions:
+        # A junction is where the filter lost the ball, not proof of a hit: the filter's own
+        # states with no hit, the schedule free (a front-wall bounce seen nearly head-on looks
+        # like a loss to the filter, and two hits would otherwise stand in for it).
+        starts.append((states, np.zeros_like(kinds), None, False))
         # Each junction read the other way round: the later piece's settled states carried
         # back through the gap, as a bounce the filter missed, into the piece before it.
         starts.append((_back_filled(ctx, segment, states), np.zeros_like(kinds), None, False))

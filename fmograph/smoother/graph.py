@@ -539,6 +539,29 @@ def _mean_information(lin: _Linearised, K: int) -> float:
     return max(total / (6.0 * K), 1e-12)
 
 
+def _drop_quick_returns(planes: np.ndarray, kinds: np.ndarray, model: BallisticModel, t: np.ndarray) -> None:
+    """Remove contacts that return to the plane just bounced off sooner than physics allows.
+
+    Leaving the floor at the least bounce speed v, the ball needs 2·v/g to come back; a wall or
+    the ceiling needs another contact or a racquet hit in between, which may not be in the
+    schedule yet, so the same bound serves for every plane.  A quicker return is a kept contact
+    that has moved, or the solver absorbing misfit with a free velocity kick.
+    """
+    return_time = 2.0 * MIN_BOUNCE_SPEED / max(float(np.linalg.norm(model.gravity)), 1e-9)
+    last_plane, last_time = NO_PLANE, -np.inf
+    for interval in range(planes.size):
+        if kinds[interval] == HIT:
+            last_plane = NO_PLANE
+            continue
+        plane_index = int(planes[interval])
+        if plane_index == NO_PLANE:
+            continue
+        if plane_index == last_plane and t[interval] - last_time < return_time:
+            planes[interval] = NO_PLANE
+            continue
+        last_plane, last_time = plane_index, float(t[interval])
+
+
 def schedule_bounces(
     model: BallisticModel,
     surfaces: Surfaces,
@@ -591,6 +614,7 @@ def schedule_bounces(
             near = np.min(np.abs(distance)) < 0.3 + speed * dt[interval] and approach >= MIN_BOUNCE_SPEED
             if near or keep_previous:
                 planes[interval] = plane_index
+    _drop_quick_returns(planes, new_kinds, model, t)
     new_kinds[planes != NO_PLANE] = BOUNCE
     return new_kinds, planes
 
@@ -627,10 +651,22 @@ def solve_segment(
         kinds_now = base_kinds
         planes = np.full(K - 1, NO_PLANE) if initial_planes is None else np.array(initial_planes, copy=True)
     lin = linearise(problem, states, kinds_now, planes, surface, drag)
+    if reschedule and initial_planes is not None and not np.array_equal(planes, initial_planes):
+        # States solved under a schedule may sit where the rule would no longer place a contact
+        # (the rule reads the path from each state; the solve froze it after a few iterations):
+        # start from whichever schedule explains them better.
+        given_planes = np.where(base_kinds == HIT, NO_PLANE, initial_planes)
+        given_kinds = np.where(base_kinds == HIT, HIT, np.where(given_planes != NO_PLANE, BOUNCE, MOTION))
+        given = linearise(problem, states, given_kinds, given_planes, surface, drag)
+        if given.cost < lin.cost:
+            kinds_now, planes, lin = given_kinds, given_planes, given
     damping = INITIAL_DAMPING * _mean_information(lin, K)
     converged = False
     iteration = 0
     rejections = 0
+    # Schedule changes are accepted even when they raise the cost (to leave a wrong contact), so
+    # the iterate kept at the end is the cheapest one seen, not merely the last.
+    best = (states, surface, drag, kinds_now, planes, lin)
     for iteration in range(1, options.max_iterations + 1):
         try:
             step, surface_step, drag_step = _solve_step(
@@ -699,6 +735,8 @@ def solve_segment(
             )
             damping = max(damping / 10.0, 1e-6)
             rejections = 0
+            if lin.cost < best[-1].cost:
+                best = (states, surface, drag, kinds_now, planes, lin)
             if not schedule_changed and (relative < options.convergence_tolerance or step_size < 1e-7):
                 converged = True
                 break
@@ -715,6 +753,9 @@ def solve_segment(
             damping *= 10.0
             if damping > 1e8:
                 break
+    if best[-1].cost < lin.cost:
+        states, surface, drag, kinds_now, planes, lin = best
+        converged = False
     solution = SegmentSolution(
         states=states,
         kinds=kinds_now,
