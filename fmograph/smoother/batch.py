@@ -385,7 +385,9 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
     )
     if segment.junctions:
         robust = _with_hits(
-            robust_problem, robust, _place_junction_hits(robust_problem, robust, segment.junctions)
+            robust_problem,
+            robust,
+            _place_junction_hits(robust_problem, robust, segment.junctions, segment.bounce_fill),
         )
     if search_hits:
         plan = _search_hits(robust_problem, robust)
@@ -933,10 +935,18 @@ class _HitPlan:
 
 
 def _place_junction_hits(
-    problem: SegmentProblem, solution: SegmentSolution, junctions: tuple[tuple[int, int], ...]
+    problem: SegmentProblem,
+    solution: SegmentSolution,
+    junctions: tuple[tuple[int, int], ...],
+    bounce_fill: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> _HitPlan:
     """Move each junction's hit to the interval of the gap that explains the data best
-    (local window solves); drop it where no hit beats the BIC penalty."""
+    (local window solves); drop it where no hit beats the BIC penalty.
+
+    The no-hit reading is also solved from ``bounce_fill`` (the earlier piece carried through
+    the gap with the bounce the filter missed): from the hit's own states a window rarely finds
+    a contact many frames away, and a whole-track start cannot decide each junction alone.
+    """
     plan = _HitPlan.start(solution)
     kinds = plan.kinds
     penalty = _hit_penalty(problem)
@@ -950,6 +960,14 @@ def _place_junction_hits(
         planes = plan.planes[a:b].copy()
         window_states = plan.states[a : b + 1].copy()
         base = solve_segment(local, window_states, kinds[a:b], initial_planes=planes, with_covariance=False)
+        if bounce_fill is not None:
+            fill_states, fill_planes = bounce_fill
+            filled = solve_segment(
+                local, fill_states[a : b + 1], kinds[a:b], initial_planes=fill_planes[a + 1 : b + 1],
+                keep_initial_planes=True, with_covariance=False,
+            )
+            if filled.chi2 < base.chi2:
+                base = filled
         _, best = _best_hit_interval(local, window_states, kinds[a:b], planes, first - a, last - a)
         plan.splice(a, best if best.chi2 < base.chi2 - penalty else base)
     return plan
@@ -980,6 +998,10 @@ def _hit_candidates(problem: SegmentProblem, solution: SegmentSolution) -> list[
     return [i for i in ordered if not (i in seen or seen.add(i)) and 0 <= i < chi2_interval.size]
 
 
+HIT_SEPARATION = 3
+"""Intervals either side of a hit where the search places no other."""
+
+
 def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan:
     """Insert velocity-free intervals where the data demand it (BIC on the local cost drop).
 
@@ -991,6 +1013,9 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan
     kinds[kinds == BOUNCE] = 0
     penalty = _hit_penalty(problem)
     blocked = np.zeros(kinds.shape, dtype=bool)
+    for hit in np.flatnonzero(kinds == HIT):
+        # Two velocity kicks a few frames apart are a free position jump, not two hits.
+        blocked[max(0, hit - HIT_SEPARATION) : hit + HIT_SEPARATION + 1] = True
     for tested, peak in enumerate(_hit_candidates(problem, solution)):
         if tested >= 40:
             break
@@ -1020,7 +1045,7 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan
         if best is not None and base.chi2 - best.chi2 > penalty:
             interval = int(np.flatnonzero((best.kinds == HIT) & (kinds[a:b] != HIT))[0]) + a
             plan.splice(a, best)
-            blocked[max(0, interval - 3) : interval + 4] = True
+            blocked[max(0, interval - HIT_SEPARATION) : interval + HIT_SEPARATION + 1] = True
         else:
             blocked[peak] = True
     return plan
