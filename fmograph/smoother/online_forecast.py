@@ -33,16 +33,14 @@ class FastForecaster:
     surfaces: Surfaces
     options: SmootherOptions
     _constants: tuple[float, float, float, float] = field(init=False, repr=False)
-    _normals: np.ndarray = field(init=False, repr=False)
-    _offsets: np.ndarray = field(init=False, repr=False)
+    # Each plane as (normal (3), offset) in plain floats: the crossing test runs on every RK4 node.
+    _planes: tuple[tuple[float, float, float, float], ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         gravity = self.model.gravity.tolist()
         object.__setattr__(self, "_constants", (*gravity, float(self.model.drag)))
-        object.__setattr__(
-            self, "_normals", np.array([p.normal for p in self.surfaces.planes]).reshape(-1, 3)
-        )
-        object.__setattr__(self, "_offsets", np.array([p.offset for p in self.surfaces.planes], dtype=float))
+        planes = tuple((*map(float, p.normal), float(p.offset)) for p in self.surfaces.planes)
+        object.__setattr__(self, "_planes", planes)
 
     def __call__(
         self, state: np.ndarray, covariance: np.ndarray, t0: float, horizon: float, step: float
@@ -60,18 +58,25 @@ class FastForecaster:
         starts: list[list[float]] = []  # their RK4 substeps' start states
         first = 0
         while first < steps:
-            # Optimistically the rest of the horizon without a bounce; it holds up to the first step
-            # with a real contact (there the path changes, and the rest is computed again).
+            # The path without a bounce, step by step, up to the first step with a real contact
+            # (there the path changes, and the rest is computed from the bounce on).
             nodes = [x]
-            for _ in range((steps - first) * substeps):
-                nodes.append(_single.rk4(self._constants, nodes[-1], h))
             bounce_step, plane = steps, NO_PLANE
-            for offset, crossed in self._crossing_steps(nodes, substeps):
+            distances = self._distances(x)
+            for offset in range(steps - first):
+                crossed: set[int] = set()
+                for _ in range(substeps):
+                    nodes.append(_single.rk4(self._constants, nodes[-1], h))
+                    following = self._distances(nodes[-1])
+                    crossed.update(self._crossed(distances, following))
+                    distances = following
+                if not crossed:
+                    continue
                 # One plane crossed: contact_time finds its contact at that sign change, so it is
                 # first_contact's answer; at a corner first_contact decides which comes first.
                 start = nodes[offset * substeps]
                 plane = (
-                    crossed[0]
+                    next(iter(crossed))
                     if len(crossed) == 1
                     else first_contact(self.model, self.surfaces, np.array(start), step)[0]
                 )
@@ -111,21 +116,19 @@ class FastForecaster:
         """predict's bounce branch: (state after dt, its Jacobian, the step's process noise)."""
         return bounce_transition(self.model, self.surfaces, x, dt, plane, self.options)
 
-    def _crossing_steps(self, nodes: list[list[float]], substeps: int) -> list[tuple[int, list[int]]]:
-        """(step from 0, planes) for the steps whose RK4 nodes go from in front of a plane to
-        behind it, in order.
+    def _distances(self, node: list[float]) -> list[float]:
+        """The node's signed distance from each plane (in ``factors._single.signed_distance``'s order)."""
+        px, py, pz = node[0], node[1], node[2]
+        return [((px * nx + py * ny) + pz * nz) - offset for nx, ny, nz, offset in self._planes]
+
+    @staticmethod
+    def _crossed(before: list[float], after: list[float]) -> list[int]:
+        """The planes a substep goes through from in front to behind.
 
         ``contact_time`` finds a contact only at such a sign change (its bracket), so a step
         without one has no bounce.
         """
-        if not self._offsets.size:
-            return []
-        distance = np.array(nodes)[:, :3] @ self._normals.T - self._offsets
-        crossing = (distance[:-1] >= 0.0) & (distance[1:] < 0.0)
-        planes_of: dict[int, set[int]] = {}
-        for node, plane in zip(*np.nonzero(crossing), strict=True):
-            planes_of.setdefault(int(node) // substeps, set()).add(int(plane))
-        return [(step, sorted(planes)) for step, planes in sorted(planes_of.items())]
+        return [plane for plane, (a, b) in enumerate(zip(before, after, strict=True)) if a >= 0.0 and b < 0.0]
 
 
 def rk4_transitions(

@@ -212,6 +212,7 @@ class TrackWindow:
         self._surface_used: dict[int, float] = {}
         self._surface_belief: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._surface_count = 0
+        self._surfaces_in_smoother: set[int] = set()  # surface keys a finished update holds
         self._released: tuple[int, np.ndarray] | None = None  # the last output (frame, state)
         self._newest: tuple[np.ndarray, np.ndarray] | None = None
         self.last_hit_frame = -1
@@ -367,6 +368,8 @@ class TrackWindow:
                 str(error).strip().splitlines()[0] if str(error).strip() else "update failed"
             ) from error
         self._newest = None
+        surfaces = self._surface_key.values()
+        self._surfaces_in_smoother.update(key for key in batch.timestamps if key in surfaces)
         if batch.slots:
             indices = list(self._smoother.getISAM2Result().getNewFactorsIndices())
             for interval, position in batch.slots:
@@ -426,6 +429,7 @@ class TrackWindow:
         for plane, used in list(self._surface_used.items()):
             if used < t - self.context.window:
                 key = self._surface_key.pop(plane)
+                self._surfaces_in_smoother.discard(key)
                 covariance = self._marginal(key)
                 self._surface_belief[plane] = (self._estimate(key), 0.5 * (covariance + covariance.T))
                 del self._surface_used[plane]
@@ -598,7 +602,8 @@ class TrackWindow:
         tau = tau if np.isfinite(tau) else 0.5 * interval.dt  # a contact clipped to an interval end
         contact = context.model.propagate(start, tau)
         key = self._surface_key.get(interval.plane)
-        if key is not None and self._smoother.calculateEstimate().exists(key):
+        # (Tracked here: calculateEstimate() would solve for every variable of the window.)
+        if key is not None and key in self._surfaces_in_smoother:
             restitution = float(self._estimate(key)[0])
         else:  # not in the smoother yet (it comes with the next update): what it starts from
             restitution = float(
