@@ -16,6 +16,7 @@ from fmograph.smoother.forecast import forecast_states
 from fmograph.smoother.gating import candidate_innovations
 from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, solve_segment
 from fmograph.smoother.options import SmootherOptions
+from fmograph.smoother.reverse import reverse_filter, time_reversed
 from fmograph.smoother.setup import (
     Measurements,
     ballistic_model,
@@ -452,13 +453,7 @@ def _propagated(ctx: _Context, states: np.ndarray, t: np.ndarray, anchor: int) -
     anchor = anchor % len(t)
     model = ballistic_model(ctx.scene, ctx.options)
     surfaces = ctx.surfaces
-    reversed_model = replace(model, drag=-model.drag)
-    restitution = np.maximum(surfaces.restitution, 0.05)
-    reversed_surfaces = replace(
-        surfaces,
-        restitution=1.0 / restitution,
-        friction=1.0 - 1.0 / np.maximum(1.0 - surfaces.friction, 0.05),
-    )
+    reversed_model, reversed_surfaces = time_reversed(model, surfaces)
     result = states.copy()
     identity = np.eye(6)
     max_speed = ctx.options.max_speed
@@ -602,7 +597,14 @@ def _robust_pass(
     all_depth[chosen] = np.isfinite(ctx.meas.depth[association[chosen]])
     problem = _problem(ctx, segment, association, all_depth, ctx.options.robust_scale)
     states = _repair_heads(ctx, problem, segment, states)
-    starts = [(states, kinds, seed_planes, True)]
+    # The filter run backwards from the track's settled end carries the range the later frames
+    # measured into a head the forward filter started with a guessed one; both are always tried.
+    backwards = reverse_filter(
+        ballistic_model(ctx.scene, ctx.options), ctx.surfaces, pinhole_rig(ctx.scene), ctx.meas, segment.t,
+        association, segment.state[-1], segment.covariance[-1], kinds == HIT, ctx.options,
+    )
+    backwards = np.where(np.isfinite(backwards), backwards, states)
+    starts = [(states, kinds, seed_planes, True), (backwards, kinds, None, False)]
     depth_start = _depth_initial_states(ctx, segment, association)
     if depth_start is None:
         depth_start = _size_initial_states(ctx, segment, association)
@@ -627,14 +629,14 @@ def _robust_pass(
         fill_states, fill_planes = segment.bounce_fill
         starts.append((fill_states, np.zeros_like(kinds), fill_planes[1:], True))
     robust, score, robust_cost = None, np.inf, np.inf
-    for x, k, planes, keep in starts:
+    for number, (x, k, planes, keep) in enumerate(starts):
         candidate = solve_segment(
             problem, x, k, initial_planes=planes, keep_initial_planes=keep, with_covariance=False
         )
         candidate_score, candidate_cost = _scored(problem, candidate)
         if candidate_score < score:
             robust, score, robust_cost = candidate, candidate_score, candidate_cost
-        if _consistent(problem, robust_cost):
+        if number >= 1 and _consistent(problem, robust_cost):
             break
     if np.sum(all_depth) < 5:
         origin = np.asarray(ctx.scene.translation)
