@@ -11,7 +11,14 @@ from factors.bounce import ContactPlane, contact_time
 from factors.measurement import pixel_depth_residual
 from fmograph.camera import centre_depth_from_surface, unproject
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Scene, Track
-from fmograph.smoother.filter import NO_PLANE, FilteredSegment, Surfaces, predict, run_filter
+from fmograph.smoother.filter import (
+    NO_PLANE,
+    TAKEOVER_CONFIDENCE_RATIO,
+    FilteredSegment,
+    Surfaces,
+    predict,
+    run_filter,
+)
 from fmograph.smoother.forecast import forecast_states
 from fmograph.smoother.gating import candidate_innovations
 from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, solve_segment
@@ -85,7 +92,7 @@ def smooth_batch(
     rig = pinhole_rig(scene)
     segments = run_filter(meas, model, rig, ctx.surfaces, options, scene.camera.fps)
     segments = join_segments(
-        segments,
+        likely_tracks(segments, meas.conf),
         options.max_join_gap * scene.camera.fps,
         lambda x, P, dt: predict(model, ctx.surfaces, x, P, dt, options),
         ctx.surfaces.planes,
@@ -167,6 +174,22 @@ def smooth_batch(
 
 GapPredictor = Callable[[np.ndarray, np.ndarray, float], tuple[np.ndarray, np.ndarray, int]]
 """``(state, covariance, dt) -> (state, covariance, bounce plane)``: one step of the filter's model."""
+
+
+def likely_tracks(segments: list[FilteredSegment], conf: np.ndarray) -> list[FilteredSegment]:
+    """The filter tracks whose detections the detector believes in, relative to the best track.
+
+    A track whose mean detector confidence is under 1/TAKEOVER_CONFIDENCE_RATIO of the most
+    believed track's is a distractor the filter followed while the ball was hidden or gone (a
+    player's hand, a shoe): the ball is at most one object, and the detector says it is not
+    this one.  Its detections stay in the verdicts as outside every track.  Detectors that report
+    no confidence (all equal) keep every track.
+    """
+    if len(segments) < 2:
+        return segments
+    means = [float(np.mean(conf[s.association[s.association >= 0]])) for s in segments]
+    floor = max(means) / TAKEOVER_CONFIDENCE_RATIO
+    return [s for s, mean in zip(segments, means, strict=True) if mean >= floor]
 
 
 def join_segments(

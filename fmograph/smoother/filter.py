@@ -151,6 +151,11 @@ class _Hypothesis:
     def hits_in_last(self, frames: int) -> int:
         return sum(1 for m in self.association[-frames:] if m >= 0)
 
+    def confidence_in_last(self, frames: int, conf: np.ndarray) -> float:
+        """Mean detector confidence of the measurements taken in the last ``frames`` frames."""
+        taken = [m for m in self.association[-frames:] if m >= 0]
+        return float(np.mean(conf[taken])) if taken else 0.0
+
 
 @dataclass(frozen=True)
 class FilteredSegment:
@@ -240,6 +245,13 @@ def _frame_groups(meas: Measurements) -> dict[int, np.ndarray]:
     return {int(frames[s]): order[s:e] for s, e in zip(starts, ends, strict=True)}
 
 
+TAKEOVER_CONFIDENCE_RATIO = 2.0
+"""A confirmed tentative whose recent detections carry this many times the track's mean detector
+confidence is the ball and the track is not: the confidence read as the detector's probability
+that a box is the ball, twice as likely.  Equal confidences (a detector that reports none) never
+trigger it."""
+
+
 def run_filter(
     meas: Measurements,
     model: BallisticModel,
@@ -297,14 +309,19 @@ def run_filter(
         )
         # The tentative takes over when the track has lost the ball for a while, or when the
         # track is missing now and the tentative explains more of the recent frames than it does
-        # (a track kept alive by a stray association now and then is not healthy).
+        # (a track kept alive by a stray association now and then is not healthy), or when the
+        # detector is far surer of the tentative's detections (a track that hopped onto a
+        # player's hand while the ball was hidden keeps finding it, frame after frame).
+        window = options.confirm_window
         if best is not None and (
             track is None
             or t - track.last_hit_time >= switch_after
             or (
                 track.association[-2:] == [-1, -1]
-                and best.hits_in_last(options.confirm_window) > track.hits_in_last(options.confirm_window)
+                and best.hits_in_last(window) > track.hits_in_last(window)
             )
+            or best.confidence_in_last(window, meas.conf)
+            >= TAKEOVER_CONFIDENCE_RATIO * track.confidence_in_last(window, meas.conf)
         ):
             if track is not None:
                 segments.append(_finish(track))
@@ -321,12 +338,15 @@ def run_filter(
             if id(h) not in confirmed_ids and h.association[-2:] != [-1, -1] and t - h.last_hit_time < 0.1
         ]
         if track is None or track.association[-1] < 0:
-            for local in np.flatnonzero(~used):
-                hyp = initial_hypothesis(rig, surfaces, meas, int(candidates[local]), options)
-                hyp.record(
-                    frame, t, int(candidates[local]), bool(np.isfinite(meas.depth[candidates[local]])), -1
-                )
-                tentatives.append(hyp)
+            fresh = np.flatnonzero(~used)
+        else:
+            # Beside a track that took a detection: only candidates the detector is far surer of.
+            floor = TAKEOVER_CONFIDENCE_RATIO * track.confidence_in_last(options.confirm_window, meas.conf)
+            fresh = np.flatnonzero(~used & (meas.conf[candidates] >= floor))
+        for local in fresh:
+            hyp = initial_hypothesis(rig, surfaces, meas, int(candidates[local]), options)
+            hyp.record(frame, t, int(candidates[local]), bool(np.isfinite(meas.depth[candidates[local]])), -1)
+            tentatives.append(hyp)
         if len(tentatives) > options.max_tentative:
             tentatives.sort(key=lambda h: (h.hits_in_last(options.confirm_window), h.last_hit_time))
             tentatives = tentatives[-options.max_tentative :]
