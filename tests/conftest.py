@@ -141,3 +141,27 @@ def corner_shot() -> tuple[SimulatedShot, Detections, DetectionLabels]:
 @pytest.fixture(scope="session")
 def rally_shot() -> tuple[SimulatedShot, Detections, DetectionLabels]:
     return simulated_case("rally", 0)
+
+
+def ball_and_distractor(ball_conf: float, distractor_conf: float) -> tuple[Detections, object, np.ndarray]:
+    """A ball seen from frame 30 on, and a second ball-like flight (another shot's) seen all along."""
+    shot, _, _ = simulated_case("1", 0)
+    other, _, _ = simulated_case("1", 1)
+    scene = shot.scene
+    ball = make_exact_detections(scene, shot.flight.truth(visible=shot.in_view))
+    ball = ball.subset(ball.frame >= 30)
+    distractor = make_exact_detections(scene, other.flight.truth(visible=other.in_view))
+    distractor = distractor.subset(distractor.frame <= 70)
+    frame = np.concatenate([ball.frame, distractor.frame])
+    order = np.argsort(frame, kind="stable")
+
+    def joined(name: str) -> np.ndarray:
+        return np.concatenate([getattr(ball, name), getattr(distractor, name)])[order]
+
+    conf = np.concatenate([np.full(len(ball), ball_conf), np.full(len(distractor), distractor_conf)])[order]
+    is_ball = np.concatenate([np.ones(len(ball), bool), np.zeros(len(distractor), bool)])[order]
+    detections = Detections.from_arrays(
+        frame[order], joined("u"), joined("v"), fps=scene.camera.fps, t=joined("t"), w=joined("w"),
+        h=joined("h"), conf=conf, depth=joined("depth"),
+    )
+    return detections, scene, is_ball

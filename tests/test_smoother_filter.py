@@ -3,37 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
-from conftest import make_exact_detections, simulated_case
+from conftest import ball_and_distractor
 
 from fmograph.model import Detections
 from fmograph.smoother.batch import likely_tracks, scene_surfaces
 from fmograph.smoother.filter import FilteredSegment, run_filter
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import ballistic_model, pinhole_rig, prepare_measurements
-
-
-def _ball_and_distractor(ball_conf: float, distractor_conf: float) -> tuple[Detections, object, np.ndarray]:
-    """A ball seen from frame 30 on, and a second ball-like flight (another shot's) seen all along."""
-    shot, _, _ = simulated_case("1", 0)
-    other, _, _ = simulated_case("1", 1)
-    scene = shot.scene
-    ball = make_exact_detections(scene, shot.flight.truth(visible=shot.in_view))
-    ball = ball.subset(ball.frame >= 30)
-    distractor = make_exact_detections(scene, other.flight.truth(visible=other.in_view))
-    distractor = distractor.subset(distractor.frame <= 70)
-    frame = np.concatenate([ball.frame, distractor.frame])
-    order = np.argsort(frame, kind="stable")
-
-    def joined(name: str) -> np.ndarray:
-        return np.concatenate([getattr(ball, name), getattr(distractor, name)])[order]
-
-    conf = np.concatenate([np.full(len(ball), ball_conf), np.full(len(distractor), distractor_conf)])[order]
-    is_ball = np.concatenate([np.ones(len(ball), bool), np.zeros(len(distractor), bool)])[order]
-    detections = Detections.from_arrays(
-        frame[order], joined("u"), joined("v"), fps=scene.camera.fps, t=joined("t"), w=joined("w"),
-        h=joined("h"), conf=conf, depth=joined("depth"),
-    )
-    return detections, scene, is_ball
 
 
 def _segments(detections: Detections, scene: object) -> list[FilteredSegment]:
@@ -53,7 +29,7 @@ def _ball_frames_before(segments: list[FilteredSegment], is_ball: np.ndarray, fr
 
 
 def test_a_believed_ball_takes_over_from_a_distractor_track() -> None:
-    detections, scene, is_ball = _ball_and_distractor(ball_conf=0.9, distractor_conf=0.1)
+    detections, scene, is_ball = ball_and_distractor(ball_conf=0.9, distractor_conf=0.1)
     segments = _segments(detections, scene)
     # While the distractor is still seen (to frame 70), the ball is followed from shortly after
     # it appears at frame 30.
@@ -61,13 +37,13 @@ def test_a_believed_ball_takes_over_from_a_distractor_track() -> None:
 
 
 def test_equal_confidences_leave_a_healthy_track_alone() -> None:
-    detections, scene, is_ball = _ball_and_distractor(ball_conf=1.0, distractor_conf=1.0)
+    detections, scene, is_ball = ball_and_distractor(ball_conf=1.0, distractor_conf=1.0)
     segments = _segments(detections, scene)
     assert _ball_frames_before(segments, is_ball, 70) <= 5
 
 
 def test_likely_tracks_drops_the_tracks_the_detector_does_not_believe() -> None:
-    detections, scene, is_ball = _ball_and_distractor(ball_conf=0.9, distractor_conf=0.1)
+    detections, scene, is_ball = ball_and_distractor(ball_conf=0.9, distractor_conf=0.1)
     options = SmootherOptions()
     meas = prepare_measurements(detections, scene, options)  # type: ignore[arg-type]
     segments = _segments(detections, scene)

@@ -11,7 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import make_exact_detections, make_floor_scene, make_parabola_truth, shot_truth, simulated_case
+from conftest import (
+    ball_and_distractor,
+    make_exact_detections,
+    make_floor_scene,
+    make_parabola_truth,
+    shot_truth,
+    simulated_case,
+)
 
 from fmograph import cli
 from fmograph.errors import InputError
@@ -374,3 +381,18 @@ def test_memoised_factors_linearise_as_the_adapters_and_follow_moved_values() ->
             ours, theirs = _linearised(memoised, values), _linearised(reference, values)
             for mine, expected in zip(ours, theirs, strict=True):
                 np.testing.assert_allclose(mine, expected, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize(("ball_conf", "expect_takeover"), [(0.9, True), (0.1, False)])
+def test_online_track_follows_the_believed_detection(ball_conf: float, expect_takeover: bool) -> None:
+    """A ball seen from frame 30 beside a ball-like flight seen all along: the one the detector
+    believes (confidence 0.9 against 0.1) holds the track while both are in view."""
+    distractor_conf = 0.1 if expect_takeover else 0.9
+    detections, scene, is_ball = ball_and_distractor(ball_conf=ball_conf, distractor_conf=distractor_conf)
+    track = smooth_online(detections, scene, online_output="filtered")  # type: ignore[arg-type]
+    accepted = track.verdicts.accepted
+    ball_taken = int(np.sum(accepted & is_ball & (detections.frame < 70)))
+    if expect_takeover:
+        assert ball_taken >= 30
+    else:
+        assert ball_taken <= 5

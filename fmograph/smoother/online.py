@@ -27,6 +27,7 @@ states still inside the window.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -35,7 +36,13 @@ import numpy as np
 
 from fmograph.errors import InputError
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Scene, Track
-from fmograph.smoother.filter import NO_PLANE, Surfaces, initial_hypothesis, predict
+from fmograph.smoother.filter import (
+    NO_PLANE,
+    TAKEOVER_CONFIDENCE_RATIO,
+    Surfaces,
+    initial_hypothesis,
+    predict,
+)
 from fmograph.smoother.forecast import Forecast
 from fmograph.smoother.gating import CandidateInnovations, candidate_innovations, kalman_update
 from fmograph.smoother.online_forecast import FastForecaster
@@ -170,6 +177,11 @@ class _Tentative:
     def hits_in_last(self, frames: int) -> int:
         return sum(1 for step in self.history[-frames:] if step.observation is not None)
 
+    def confidence_in_last(self, frames: int) -> float:
+        """Mean detector confidence of the detections taken in the last ``frames`` frames."""
+        taken = [step.observation.conf for step in self.history[-frames:] if step.observation is not None]
+        return float(np.mean(taken)) if taken else 0.0
+
     def missed_twice(self) -> bool:
         return len(self.history) >= 2 and all(step.observation is None for step in self.history[-2:])
 
@@ -194,6 +206,7 @@ def _observation(meas: Measurements, index: int, use_depth: bool, mahalanobis: f
         depth_sigma=float(meas.depth_sigma[index]),
         mahalanobis=mahalanobis,
         depth_dropped=has_depth and not use_depth,
+        conf=float(meas.conf[index]),
     )
 
 
@@ -323,6 +336,8 @@ class OnlineSmoother:
         )
         self._window: TrackWindow | None = None
         self._tentatives: list[_Tentative] = []
+        # The track's detector confidences over its last frames (None: a frame without one).
+        self._recent_confidence: deque[float | None] = deque(maxlen=self.options.confirm_window)
         self._track_count = 0
         self._last: tuple[int, float] | None = None
         self._lost_track = False
@@ -389,7 +404,15 @@ class OnlineSmoother:
         confirmed = [
             h for h in self._tentatives if h.confirmable(self.options) and self.context.possible(h.x)
         ]
-        if confirmed and (self._window is None or t - self._window.last_hit_time >= self._switch_after):
+        window_frames = self.options.confirm_window
+        track_confidence = self._track_confidence(window_frames)
+        if confirmed and (
+            self._window is None
+            or t - self._window.last_hit_time >= self._switch_after
+            # The detector is far surer of the tentative's detections (as in the batch filter).
+            or max(h.confidence_in_last(window_frames) for h in confirmed)
+            >= TAKEOVER_CONFIDENCE_RATIO * track_confidence
+        ):
             if self._window is not None:
                 lagged.extend(self._end_track())
             return self._confirm(confirmed, frame, t, gating, lagged)
@@ -402,10 +425,11 @@ class OnlineSmoother:
             and t - h.last_hit_time < TENTATIVE_PATIENCE
             and self.context.possible(h.x)
         ]
-        if self._window is None or gating.chosen < 0:
-            self._tentatives.extend(
-                _seed(self.context, meas, int(i), frame, t) for i in np.flatnonzero(~used)
-            )
+        fresh = ~used
+        if self._window is not None and gating.chosen >= 0:
+            # Beside a track that took a detection: only candidates the detector is far surer of.
+            fresh &= meas.conf >= TAKEOVER_CONFIDENCE_RATIO * track_confidence
+        self._tentatives.extend(_seed(self.context, meas, int(i), frame, t) for i in np.flatnonzero(fresh))
         if len(self._tentatives) > self.options.max_tentative:
             self._tentatives.sort(
                 key=lambda h: (h.hits_in_last(self.options.confirm_window), h.last_hit_time)
@@ -424,6 +448,11 @@ class OnlineSmoother:
         if not len(candidates):
             return self._no_measurements
         return prepare_measurements(candidates, self._measurement_scene, self.options)
+
+    def _track_confidence(self, frames: int) -> float:
+        """Mean detector confidence of the track's detections in its last ``frames`` frames."""
+        taken = [conf for conf in list(self._recent_confidence)[-frames:] if conf is not None]
+        return float(np.mean(taken)) if taken else 0.0
 
     def _follow_track(self, window: TrackWindow, frame: int, t: float, meas: Measurements) -> _Gating:
         """Gate the candidates against the track's prediction; extend its window (unless it ends now)."""
@@ -445,6 +474,7 @@ class OnlineSmoother:
                 gating.choose(observation)
         if observation is None and t - window.last_hit_time > options.max_gap:
             return gating  # the track ends in this frame: no state for it
+        self._recent_confidence.append(observation.conf if observation is not None else None)
         window.add_frame(frame, t, plane, initial, observation)
         if not self.context.possible(window.newest()[0]):
             self._lost_track = True  # outside the room or at the camera: not the ball any more
@@ -484,6 +514,9 @@ class OnlineSmoother:
             return self._estimate(frame, t, gating, lagged)
         self._track_count += 1
         self._window = window
+        self._recent_confidence.clear()
+        for step in steps[-self.options.confirm_window :]:
+            self._recent_confidence.append(step.observation.conf if step.observation is not None else None)
         newest = steps[-1].observation
         if newest is not None:
             # The hypothesis took this candidate before there was a track to gate it against.

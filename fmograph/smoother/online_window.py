@@ -55,6 +55,7 @@ class Observation:
     depth_sigma: float
     mahalanobis: float  # distance from the prediction it was gated against (NaN for a seed)
     depth_dropped: bool = False  # it had a depth that failed the depth gate
+    conf: float = 1.0  # the detector's confidence in it
 
     @property
     def depth_used(self) -> bool:
