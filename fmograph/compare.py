@@ -435,7 +435,7 @@ def targets_table(comparison: Comparison) -> str:
         best = comparison.labels.get(check.best_key, "none")
         lines.append(
             f"| {check.dataset} | {_cell(check.batch_cm, 1)} | {best} | {_cell(check.best_cm, 1)} | "
-            f"{_cell(100 * check.reduction, 0)} % {'pass' if check.beats_baselines else 'MISS'} | "
+            f"{_cell(100 * check.reduction, 1)} % {'pass' if check.beats_baselines else 'MISS'} | "
             f"{_cell(check.reference_cm, 1)} | {'pass' if check.beats_reference else 'MISS'} |"
         )
     return "\n".join(lines)

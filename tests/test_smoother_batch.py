@@ -167,3 +167,56 @@ def test_one_ball_per_frame_trims_or_drops_overlapping_tracks() -> None:
     # The tail's junction keeps pointing at the same frames.
     (first, last), = tail.junctions
     assert tail.frame[first] == 57 and tail.frame[last] == 58
+
+
+def test_prune_hits_takes_out_a_hit_the_flight_does_not_need_and_keeps_a_real_one() -> None:
+    """A spurious hit put into a good solution of a hit-free flight is removed; a rally's true
+    racquet hit survives the same test."""
+    import fmograph.smoother.batch as batch
+    from fmograph.smoother.graph import HIT, solve_segment
+    from fmograph.smoother.options import SmootherOptions
+    from fmograph.smoother.setup import prepare_measurements
+
+    def solved(scenario: str, seed: int):
+        shot, detections, _ = simulated_case(scenario, seed)
+        options = SmootherOptions()
+        ctx = batch._Context(
+            prepare_measurements(detections, shot.scene, options), shot.scene, options,
+            batch.scene_surfaces(shot.scene),
+        )
+        truth = shot_truth(shot)
+        track = smooth_batch(detections, shot.scene)
+        longest = max(np.unique(track.track_id), key=lambda i: np.sum(track.track_id == i))
+        rows = track.track_id == longest
+        segment = FilteredSegment(
+            frame=track.frame[rows], t=track.t[rows],
+            state=np.column_stack([track.position[rows], track.velocity[rows]]),
+            covariance=track.covariance[rows],
+            association=np.full(int(rows.sum()), -1), depth_used=np.zeros(int(rows.sum()), bool),
+            bounce_plane=np.full(int(rows.sum()), -1),
+        )
+        index = np.flatnonzero((ctx.meas.frame >= segment.frame[0]) & (ctx.meas.frame <= segment.frame[-1]))
+        accepted = track.verdicts.accepted[ctx.meas.row[index]]
+        association = segment.association.copy()
+        association[ctx.meas.frame[index[accepted]] - segment.frame[0]] = index[accepted]
+        depth = np.zeros(association.shape, bool)
+        depth[association >= 0] = np.isfinite(ctx.meas.depth[association[association >= 0]])
+        problem = batch._problem(ctx, segment, association, depth)
+        return shot, truth, segment, problem
+
+    shot, _, segment, problem = solved("1", 0)
+    kinds = np.zeros(len(segment.t) - 1, dtype=int)
+    kinds[len(kinds) // 2] = HIT
+    with_spurious = solve_segment(problem, segment.state, kinds, with_covariance=False)
+    assert np.sum(with_spurious.kinds == HIT) == 1
+    assert np.sum(batch._prune_hits(problem, with_spurious).kinds == HIT) == 0
+
+    shot, _, segment, problem = solved("rally", 0)
+    true_hits = [e.t for e in shot.flight.events if e.plane == "hit" and segment.t[0] < e.t < segment.t[-1]]
+    assert true_hits
+    kinds = np.zeros(len(segment.t) - 1, dtype=int)
+    for t_hit in true_hits:
+        kinds[int(np.searchsorted(segment.t, t_hit)) - 1] = HIT
+    solution = solve_segment(problem, segment.state, kinds, with_covariance=False)
+    kept = np.sum(batch._prune_hits(problem, solution).kinds == HIT)
+    assert kept == np.sum(solution.kinds == HIT) == len(true_hits)

@@ -417,6 +417,10 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
         plan = _search_hits(robust_problem, robust)
         if np.any(plan.kinds == HIT):
             robust = _with_hits(robust_problem, robust, plan)
+    if np.any(robust.kinds == HIT):
+        plan = _prune_hits(robust_problem, robust)
+        if np.sum(plan.kinds == HIT) < np.sum(robust.kinds == HIT):
+            robust = _with_hits(robust_problem, robust, plan)
     kinds = np.where(robust.kinds == HIT, HIT, 0)
     planes, states = robust.planes, robust.states
     association, depth_used, *_ = _reassociate(ctx, segment, robust, association, all_depth)
@@ -1073,6 +1077,34 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan
             blocked[max(0, interval - HIT_SEPARATION) : interval + HIT_SEPARATION + 1] = True
         else:
             blocked[peak] = True
+    return plan
+
+
+def _prune_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan:
+    """Take out the hits the data no longer need (backward elimination, BIC on a local window).
+
+    Hits come from filter junctions and from a greedy search, each decided before the others'
+    neighbours settled; once the track has, a hit whose window explains the data within the BIC
+    penalty without it was standing in for a bounce or a range the track now has right.
+    """
+    plan = _HitPlan.start(solution)
+    kinds = plan.kinds
+    kinds[kinds == BOUNCE] = 0
+    penalty = _hit_penalty(problem)
+    for hit in np.flatnonzero(kinds == HIT):
+        a = max(0, hit - HIT_WINDOW_FRAMES)
+        b = min(kinds.size, hit + HIT_WINDOW_FRAMES + 1)
+        local = _window(problem, a, b, TRIAL_ITERATIONS)
+        if local is None:
+            continue
+        states, planes = plan.states[a : b + 1], plan.planes[a:b]
+        with_hit = solve_segment(local, states, kinds[a:b], initial_planes=planes, with_covariance=False)
+        trial_kinds = kinds[a:b].copy()
+        trial_kinds[hit - a] = 0
+        without = solve_segment(local, states, trial_kinds, initial_planes=planes, with_covariance=False)
+        if without.chi2 <= with_hit.chi2 + penalty:
+            kinds[hit] = 0
+            plan.splice(a, without)
     return plan
 
 
