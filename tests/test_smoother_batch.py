@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from conftest import shot_truth, simulated_case
@@ -220,3 +222,33 @@ def test_prune_hits_takes_out_a_hit_the_flight_does_not_need_and_keeps_a_real_on
     solution = solve_segment(problem, segment.state, kinds, with_covariance=False)
     kept = np.sum(batch._prune_hits(problem, solution).kinds == HIT)
     assert kept == np.sum(solution.kinds == HIT) == len(true_hits)
+
+
+def test_lagged_states_put_the_online_solution_on_the_segment_frames() -> None:
+    """The online start: online rows replace the filter's states at their frames (forecast rows
+    never), the filter's states stay elsewhere, and too little overlap gives no start."""
+    import fmograph.smoother.batch as batch
+    from fmograph.model import Track
+
+    frames = np.arange(10, 30)
+    segment = FilteredSegment(
+        frame=frames, t=frames / 60.0, state=np.zeros((20, 6)), covariance=np.repeat(np.eye(6)[None], 20, 0),
+        association=np.zeros(20, int), depth_used=np.zeros(20, bool), bounce_plane=np.full(20, -1),
+    )
+    online_frames = np.arange(14, 40)
+    states = np.column_stack([online_frames, np.ones(26), np.zeros(26)])
+    status = np.where(online_frames >= 25, "forecast", "filled").astype(object)
+    track = Track(
+        frame=online_frames, t=online_frames / 60.0, position=states, velocity=np.ones((26, 3)),
+        covariance=np.repeat(np.eye(3)[None], 26, 0), status=status, track_id=np.zeros(26, int),
+    )
+    ctx = batch._Context(None, None, None, None, lagged=track)  # type: ignore[arg-type]
+    out = batch._lagged_states(ctx, segment, segment.state)
+    assert out is not None
+    taken = (frames >= 14) & (frames < 25)
+    np.testing.assert_array_equal(out[taken, 0], frames[taken])
+    np.testing.assert_array_equal(out[taken, 3:], 1.0)
+    np.testing.assert_array_equal(out[~taken], 0.0)
+    later = np.arange(27, 53)  # 3 of the segment's 20 frames
+    short = batch._Context(None, None, None, None, lagged=replace(track, frame=later, t=later / 60.0))  # type: ignore[arg-type]
+    assert batch._lagged_states(short, segment, segment.state) is None

@@ -51,6 +51,8 @@ class _Context:
     scene: Scene
     options: SmootherOptions
     surfaces: Surfaces
+    lagged: Track | None = None
+    """The fixed-lag online smoother's output on the same detections: a start for each track."""
 
 
 def scene_surfaces(scene: Scene) -> Surfaces:
@@ -88,6 +90,10 @@ def smooth_batch(
         meas = meas.subset(np.asarray(oracle.inliers, dtype=bool))
         meas = replace(meas, depth=np.where(np.asarray(oracle.depth_inliers)[meas.row], meas.depth, np.nan))
         ctx = replace(ctx, meas=meas)
+    if oracle is None and options.online_start:
+        from fmograph.smoother.online import smooth_online  # the online smoother's own imports
+
+        ctx = replace(ctx, lagged=smooth_online(detections, scene, lag=ONLINE_START_LAG, options=options))
     model = ballistic_model(scene, options)
     rig = pinhole_rig(scene)
     segments = run_filter(meas, model, rig, ctx.surfaces, options, scene.camera.fps)
@@ -632,6 +638,12 @@ def _robust_pass(
     )
     backwards = np.where(np.isfinite(backwards), backwards, states)
     starts = [(states, kinds, seed_planes, True), (backwards, kinds, None, False)]
+    # The fixed-lag smoother's track: each of its states was solved on a window around it, so
+    # a wrong range or schedule in one stretch does not carry into the next.
+    lagged = _lagged_states(ctx, segment, states)
+    if lagged is not None:
+        starts.append((lagged, kinds, None, False))
+    always_tried = len(starts)
     depth_start = _depth_initial_states(ctx, segment, association)
     if depth_start is None:
         depth_start = _size_initial_states(ctx, segment, association)
@@ -663,7 +675,7 @@ def _robust_pass(
         candidate_score, candidate_cost = _scored(problem, candidate)
         if candidate_score < score:
             robust, score, robust_cost = candidate, candidate_score, candidate_cost
-        if number >= 1 and _consistent(problem, robust_cost):
+        if number >= always_tried - 1 and _consistent(problem, robust_cost):
             break
     if np.sum(all_depth) < 5:
         origin = np.asarray(ctx.scene.translation)
@@ -677,6 +689,29 @@ def _robust_pass(
             if alternative_score < score:
                 robust, score = alternative, alternative_score
     return robust, problem, all_depth, score
+
+
+ONLINE_START_LAG = 0.5
+
+
+def _lagged_states(ctx: _Context, segment: FilteredSegment, states: np.ndarray) -> np.ndarray | None:
+    """The online smoother's states at the segment's frames (the filter's where it has none)."""
+    lagged = ctx.lagged
+    if lagged is None or not len(lagged):
+        return None
+    rows = lagged.status != "forecast"
+    frames = lagged.frame[rows]
+    order = np.argsort(frames, kind="stable")
+    frames = frames[order]
+    found = np.searchsorted(frames, segment.frame)
+    found = np.clip(found, 0, frames.size - 1)
+    hit = frames[found] == segment.frame
+    if np.mean(hit) < 0.5:
+        return None
+    online = np.column_stack([lagged.position[rows][order], lagged.velocity[rows][order]])
+    out = states.copy()
+    out[hit] = online[found[hit]]
+    return out
 
 
 def _truncated_cost(problem: SegmentProblem, solution: SegmentSolution) -> float:

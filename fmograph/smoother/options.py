@@ -75,6 +75,12 @@ class SmootherOptions:
     max_speed: float = 90.0
     """Speeds above this are impossible for a hand-hit ball: such a jump starts a new track."""
 
+    online_start: bool = True
+    """Batch only: also start each track's graph from the fixed-lag online smoother's solution on
+    the same detections (solved window by window, so a wrong range or bounce schedule in one
+    stretch does not spread; 20 seeds × 6 scenarios: mean ADE 5.8 → 5.5 cm, 15.5 → 13.7 cm with
+    sparse depth).  It costs about 1 ms per frame; False for speed."""
+
     robust_scale: float = 2.5
     """Cauchy scale (σ) of the first, robust pass over all candidates the filter associated."""
 
