@@ -4,8 +4,8 @@
 
 Medians hide the runs that go wrong, and those are what a user remembers.  For each scenario and each way
 of losing depth (the noise model's uniform dropout, and the rendered stereo sensor's dropout of small and
-blurred balls), this prints the median 3D ADE, how many runs exceed ``--fail-cm``, and the mean log-ADE
-(a single number that moves with both the typical error and the failures).
+blurred balls), this prints the median 3D ADE, how many runs exceed ``--fail-cm``, and over all runs the
+median, the mean and the mean log-ADE (one number that moves with both the typical error and the failures).
 """
 
 from __future__ import annotations
@@ -51,8 +51,8 @@ def main(argv: list[str] | None = None) -> int:
         f"(python bench/bench_robustness.py --seeds {args.seeds})\n"
     )
     columns = " | ".join(scenarios)
-    print(f"| depth dropout | {columns} | all: median | all: failures | all: mean log-ADE |")
-    print("|---" * (len(scenarios) + 4) + "|")
+    print(f"| depth dropout | {columns} | all: median | all: mean | all: failures | all: mean log-ADE |")
+    print("|---" * (len(scenarios) + 5) + "|")
     for dropout in DROPOUTS:
         cells, pooled = [], []
         for scenario in scenarios:
@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
         values = np.array(pooled)
         print(
             f"| {dropout} | " + " | ".join(cells)
-            + f" | {np.median(values):.1f} | {int(np.sum(values > args.fail_cm))}/{values.size}"
+            + f" | {np.median(values):.1f} | {np.mean(values):.2f}"
+            + f" | {int(np.sum(values > args.fail_cm))}/{values.size}"
             + f" | {np.mean(np.log(values)):.3f} |"
         )
     return 0
