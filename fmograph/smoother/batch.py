@@ -417,7 +417,7 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
         robust = _with_hits(
             robust_problem,
             robust,
-            _place_junction_hits(robust_problem, robust, segment.junctions, segment.bounce_fill),
+            _place_junction_hits(robust_problem, robust, segment.junctions, segment.bounce_fill, ctx),
         )
     if search_hits:
         plan = _search_hits(robust_problem, robust)
@@ -957,10 +957,21 @@ JUNCTION_COARSE_TRIALS = 4
 
 
 def _best_hit_interval(
-    local: SegmentProblem, states: np.ndarray, kinds: np.ndarray, planes: np.ndarray, first: int, last: int
+    local: SegmentProblem,
+    states: np.ndarray,
+    kinds: np.ndarray,
+    planes: np.ndarray,
+    first: int,
+    last: int,
+    carried_back: Callable[[int], np.ndarray] | None = None,
 ) -> tuple[int, SegmentSolution]:
     """The interval in [first, last] where one hit explains the window best, and that window's
-    solution: coarse to fine, since the cost varies smoothly with the hit's place across a gap."""
+    solution: coarse to fine, since the cost varies smoothly with the hit's place across a gap.
+
+    ``carried_back(interval)``, where given, is a second start for each place: the states after
+    the hit replaced by the later piece carried back to it through the bounce model (a hit just
+    before a wall bounce leaves a gap the straight fill cannot explain).
+    """
     solved: dict[int, SegmentSolution] = {}
 
     def cost(interval: int) -> float:
@@ -970,6 +981,12 @@ def _best_hit_interval(
             solved[interval] = solve_segment(
                 local, states, trial_kinds, initial_planes=trial_planes, with_covariance=False
             )
+            if carried_back is not None:
+                other = solve_segment(
+                    local, carried_back(interval), trial_kinds, with_covariance=False
+                )
+                if other.chi2 < solved[interval].chi2:
+                    solved[interval] = other
         return solved[interval].chi2
 
     stride = max(1, (last - first + 1) // JUNCTION_COARSE_TRIALS)
@@ -1003,6 +1020,7 @@ def _place_junction_hits(
     solution: SegmentSolution,
     junctions: tuple[tuple[int, int], ...],
     bounce_fill: tuple[np.ndarray, np.ndarray] | None = None,
+    ctx: _Context | None = None,
 ) -> _HitPlan:
     """Move each junction's hit to the interval of the gap that explains the data best
     (local window solves); drop it where no hit beats the BIC penalty.
@@ -1032,7 +1050,20 @@ def _place_junction_hits(
             )
             if filled.chi2 < base.chi2:
                 base = filled
-        _, best = _best_hit_interval(local, window_states, kinds[a:b], planes, first - a, last - a)
+        settled = min(last + 1 + SETTLE_FRAMES, b)
+
+        def carried_back(interval: int, a: int = a, b: int = b, settled: int = settled) -> np.ndarray:
+            trial = plan.states[a : b + 1].copy()
+            start = a + interval + 1
+            if start < settled:
+                span = slice(start, settled + 1)
+                trial[start - a : settled + 1 - a] = _propagated(ctx, plan.states[span], problem.t[span], -1)
+            return trial
+
+        _, best = _best_hit_interval(
+            local, window_states, kinds[a:b], planes, first - a, last - a,
+            carried_back if ctx is not None else None,
+        )
         plan.splice(a, best if best.chi2 < base.chi2 - penalty else base)
     return plan
 
