@@ -15,7 +15,7 @@ import numpy as np
 from factors.bounce import ContactPlane, contact_time, propagate_bounce_with_jacobians
 from factors.measurement import PinholeRig
 from factors.motion import BallisticModel
-from fmograph.smoother.gating import candidate_innovations, kalman_update
+from fmograph.smoother.gating import candidate_innovations, kalman_step
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import Measurements
 
@@ -222,21 +222,6 @@ def initial_hypothesis(
     return _Hypothesis(x=x, P=P, t=float(meas.t[index]))
 
 
-def _apply(
-    hyp: _Hypothesis, meas: Measurements, innov, k: int, options: SmootherOptions
-) -> tuple[bool, bool]:
-    """Update the hypothesis with candidate k of ``innov``; the depth only when its own gate passes."""
-    index = int(innov.index[k])
-    use_depth = bool(np.isfinite(innov.depth_distance2[k]) and innov.depth_distance2[k] <= options.gate_depth)
-    rows = [0, 1, 2] if use_depth else [0, 1]
-    sig = [meas.pixel_sigma[index], meas.pixel_sigma[index]] + (
-        [meas.depth_sigma[index]] if use_depth else []
-    )
-    R = np.diag(np.square(sig))
-    hyp.x, hyp.P = kalman_update(hyp.x, hyp.P, innov.residual[k, rows], innov.jacobian[k, rows], R)
-    return True, use_depth
-
-
 def _frame_groups(meas: Measurements) -> dict[int, np.ndarray]:
     order = np.argsort(meas.frame, kind="stable")
     frames = meas.frame[order]
@@ -380,7 +365,7 @@ def _follow(
         inside = innov.pixel_distance2 <= options.gate_pixel
         if np.any(inside):
             k = int(np.argmin(np.where(inside, innov.pixel_distance2, np.inf)))
-            _, used_depth = _apply(hyp, meas, innov, k, options)
+            hyp.x, hyp.P, used_depth = kalman_step(hyp.x, hyp.P, meas, innov, k, options.gate_depth)
             taken = int(free[k])
     hyp.record(frame, t, int(candidates[taken]) if taken >= 0 else -1, used_depth, plane)
     return taken

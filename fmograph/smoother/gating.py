@@ -155,3 +155,17 @@ def kalman_update(
     I_KH = _IDENTITY_6 - K @ H
     P_new = I_KH @ P @ I_KH.T + K @ R @ K.T
     return x_new, 0.5 * (P_new + P_new.T)
+
+
+def kalman_step(
+    x: np.ndarray, P: np.ndarray, meas: Measurements, innov: CandidateInnovations, k: int, gate_depth: float
+) -> tuple[np.ndarray, np.ndarray, bool]:
+    """EKF update with candidate k of ``innov``: its pixel, and its depth only when the depth's
+    own distance passes ``gate_depth``.  Returns the updated (x, P) and whether the depth was used."""
+    index = int(innov.index[k])
+    use_depth = bool(np.isfinite(innov.depth_distance2[k]) and innov.depth_distance2[k] <= gate_depth)
+    rows = [0, 1, 2] if use_depth else [0, 1]
+    sigmas = [meas.pixel_sigma[index]] * 2 + ([meas.depth_sigma[index]] if use_depth else [])
+    noise = np.diag(np.square(sigmas))
+    x_new, P_new = kalman_update(x, P, innov.residual[k, rows], innov.jacobian[k, rows], noise)
+    return x_new, P_new, use_depth

@@ -44,7 +44,7 @@ from fmograph.smoother.filter import (
     predict,
 )
 from fmograph.smoother.forecast import Forecast
-from fmograph.smoother.gating import CandidateInnovations, candidate_innovations, kalman_update
+from fmograph.smoother.gating import CandidateInnovations, candidate_innovations, kalman_step
 from fmograph.smoother.online_forecast import FastForecaster
 from fmograph.smoother.online_window import (
     HistoryStep,
@@ -210,25 +210,6 @@ def _observation(meas: Measurements, index: int, use_depth: bool, mahalanobis: f
     )
 
 
-def _kalman_step(
-    x: np.ndarray,
-    P: np.ndarray,
-    meas: Measurements,
-    innov: CandidateInnovations,
-    k: int,
-    options: SmootherOptions,
-) -> tuple[np.ndarray, np.ndarray, bool]:
-    """EKF update with candidate k of ``innov``; its depth only when the depth gate passes."""
-    index = int(innov.index[k])
-    use_depth = bool(np.isfinite(innov.depth_distance2[k]) and innov.depth_distance2[k] <= options.gate_depth)
-    rows = [0, 1, 2] if use_depth else [0, 1]
-    sigmas = [meas.pixel_sigma[index]] * 2 + ([meas.depth_sigma[index]] if use_depth else [])
-    x_new, P_new = kalman_update(
-        x, P, innov.residual[k, rows], innov.jacobian[k, rows], np.diag(np.square(sigmas))
-    )
-    return x_new, P_new, use_depth
-
-
 def _best_inside_gate(innov: CandidateInnovations, options: SmootherOptions) -> int:
     """The candidate with the smallest pixel distance inside the pixel gate, or −1."""
     inside = innov.pixel_distance2 <= options.gate_pixel
@@ -252,8 +233,8 @@ def _follow(
         innov = candidate_innovations(context.rig, hypothesis.x, hypothesis.P, meas, free)
         k = _best_inside_gate(innov, options)
         if k >= 0:
-            hypothesis.x, hypothesis.P, use_depth = _kalman_step(
-                hypothesis.x, hypothesis.P, meas, innov, k, options
+            hypothesis.x, hypothesis.P, use_depth = kalman_step(
+                hypothesis.x, hypothesis.P, meas, innov, k, options.gate_depth
             )
             observation = _observation(
                 meas, int(free[k]), use_depth, float(np.sqrt(innov.joint_distance2[k]))
@@ -469,7 +450,7 @@ class OnlineSmoother:
                 gating.reasons[index] = OTHER_CANDIDATE
             chosen = _best_inside_gate(innov, options)
             if chosen >= 0:
-                initial, _, use_depth = _kalman_step(x_pred, P_pred, meas, innov, chosen, options)
+                initial, _, use_depth = kalman_step(x_pred, P_pred, meas, innov, chosen, options.gate_depth)
                 observation = _observation(meas, chosen, use_depth, float(gating.mahalanobis[chosen]))
                 gating.choose(observation)
         if observation is None and t - window.last_hit_time > options.max_gap:

@@ -19,7 +19,7 @@ import numpy as np
 from factors.measurement import PinholeRig
 from factors.motion import BallisticModel
 from fmograph.smoother.filter import Surfaces, predict
-from fmograph.smoother.gating import candidate_innovations, kalman_update
+from fmograph.smoother.gating import candidate_innovations, kalman_step
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import Measurements
 
@@ -72,12 +72,6 @@ def reverse_filter(
         if association[k] >= 0:
             innovation = candidate_innovations(rig, x, P, meas, np.array([association[k]]))
             if innovation.pixel_distance2[0] <= options.gate_pixel:
-                depth_distance2 = innovation.depth_distance2[0]
-                use_depth = bool(np.isfinite(depth_distance2) and depth_distance2 <= options.gate_depth)
-                rows = [0, 1, 2] if use_depth else [0, 1]
-                index = int(association[k])
-                sigma = [meas.pixel_sigma[index]] * 2 + ([meas.depth_sigma[index]] if use_depth else [])
-                noise = np.diag(np.square(sigma))
-                x, P = kalman_update(x, P, innovation.residual[0, rows], innovation.jacobian[0, rows], noise)
+                x, P, _ = kalman_step(x, P, meas, innovation, 0, options.gate_depth)
         states[k] = FLIP * x
     return states
