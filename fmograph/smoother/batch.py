@@ -23,7 +23,7 @@ from fmograph.smoother.forecast import forecast_states
 from fmograph.smoother.gating import candidate_innovations
 from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, solve_segment
 from fmograph.smoother.options import SmootherOptions
-from fmograph.smoother.reverse import reverse_filter, time_reversed
+from fmograph.smoother.reverse import FLIP, reverse_filter, time_reversed
 from fmograph.smoother.setup import (
     Measurements,
     ballistic_model,
@@ -496,13 +496,13 @@ def _propagated(ctx: _Context, states: np.ndarray, t: np.ndarray, anchor: int) -
         if not np.linalg.norm(x[3:]) < max_speed:
             break
         result[k] = x
-    x = states[anchor] * np.array([1, 1, 1, -1, -1, -1])
+    x = FLIP * states[anchor]
     # Reversed drag speeds the ball up (it blows up in finite time): stop at the speed bound.
     for k in range(anchor - 1, max(-1, anchor - 1 - PROPAGATION_FRAMES), -1):
         x, _, _ = predict(reversed_model, reversed_surfaces, x, identity, float(t[k + 1] - t[k]), ctx.options)
         if not np.linalg.norm(x[3:]) < max_speed:
             break
-        result[k] = np.concatenate([x[:3], -x[3:]])
+        result[k] = FLIP * x
     return result
 
 
@@ -963,12 +963,12 @@ def _best_hit_interval(
     planes: np.ndarray,
     first: int,
     last: int,
-    carried_back: Callable[[int], np.ndarray] | None = None,
+    carried_back: Callable[[int], np.ndarray],
 ) -> tuple[int, SegmentSolution]:
     """The interval in [first, last] where one hit explains the window best, and that window's
     solution: coarse to fine, since the cost varies smoothly with the hit's place across a gap.
 
-    ``carried_back(interval)``, where given, is a second start for each place: the states after
+    ``carried_back(interval)`` is a second start for each place: the states after
     the hit replaced by the later piece carried back to it through the bounce model (a hit just
     before a wall bounce leaves a gap the straight fill cannot explain).
     """
@@ -981,12 +981,9 @@ def _best_hit_interval(
             solved[interval] = solve_segment(
                 local, states, trial_kinds, initial_planes=trial_planes, with_covariance=False
             )
-            if carried_back is not None:
-                other = solve_segment(
-                    local, carried_back(interval), trial_kinds, with_covariance=False
-                )
-                if other.chi2 < solved[interval].chi2:
-                    solved[interval] = other
+            other = solve_segment(local, carried_back(interval), trial_kinds, with_covariance=False)
+            if other.chi2 < solved[interval].chi2:
+                solved[interval] = other
         return solved[interval].chi2
 
     stride = max(1, (last - first + 1) // JUNCTION_COARSE_TRIALS)
@@ -1019,8 +1016,8 @@ def _place_junction_hits(
     problem: SegmentProblem,
     solution: SegmentSolution,
     junctions: tuple[tuple[int, int], ...],
-    bounce_fill: tuple[np.ndarray, np.ndarray] | None = None,
-    ctx: _Context | None = None,
+    bounce_fill: tuple[np.ndarray, np.ndarray] | None,
+    ctx: _Context,
 ) -> _HitPlan:
     """Move each junction's hit to the interval of the gap that explains the data best
     (local window solves); drop it where no hit beats the BIC penalty.
@@ -1034,9 +1031,7 @@ def _place_junction_hits(
     penalty = _hit_penalty(problem)
     for first, last in junctions:
         kinds[first : last + 1] = np.where(kinds[first : last + 1] == HIT, 0, kinds[first : last + 1])
-        a = max(0, first - HIT_WINDOW_FRAMES)
-        b = min(kinds.size, last + HIT_WINDOW_FRAMES + 1)
-        local = _window(problem, a, b, TRIAL_ITERATIONS)
+        a, b, local = _trial_window(problem, first, last)
         if local is None:
             continue
         planes = plan.planes[a:b].copy()
@@ -1061,8 +1056,7 @@ def _place_junction_hits(
             return trial
 
         _, best = _best_hit_interval(
-            local, window_states, kinds[a:b], planes, first - a, last - a,
-            carried_back if ctx is not None else None,
+            local, window_states, kinds[a:b], planes, first - a, last - a, carried_back
         )
         plan.splice(a, best if best.chi2 < base.chi2 - penalty else base)
     return plan
@@ -1116,9 +1110,7 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan
             break
         if blocked[peak]:
             continue
-        a = max(0, peak - HIT_WINDOW_FRAMES)
-        b = min(kinds.size, peak + HIT_WINDOW_FRAMES + 1)  # intervals a..b-1, states a..b
-        local = _window(problem, a, b, TRIAL_ITERATIONS)
+        a, b, local = _trial_window(problem, peak, peak)
         if local is None:
             continue
         base = solve_segment(
@@ -1158,9 +1150,7 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan:
     kinds[kinds == BOUNCE] = 0
     penalty = _hit_penalty(problem)
     for hit in np.flatnonzero(kinds == HIT):
-        a = max(0, hit - HIT_WINDOW_FRAMES)
-        b = min(kinds.size, hit + HIT_WINDOW_FRAMES + 1)
-        local = _window(problem, a, b, TRIAL_ITERATIONS)
+        a, b, local = _trial_window(problem, hit, hit)
         if local is None:
             continue
         states, planes = plan.states[a : b + 1], plan.planes[a:b]
@@ -1176,6 +1166,15 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan:
 
 TRIAL_ITERATIONS = 6
 """LM iterations of a local hit trial: it starts next to its answer and is only compared."""
+
+
+def _trial_window(problem: SegmentProblem, first: int, last: int) -> tuple[int, int, SegmentProblem | None]:
+    """The local problem a hit trial on intervals [first, last] is solved on: HIT_WINDOW_FRAMES
+    either side (intervals a..b−1, states a..b), TRIAL_ITERATIONS of LM; None with too few
+    measurements in it."""
+    a = max(0, first - HIT_WINDOW_FRAMES)
+    b = min(len(problem.t) - 1, last + HIT_WINDOW_FRAMES + 1)
+    return a, b, _window(problem, a, b, TRIAL_ITERATIONS)
 
 
 def _window(

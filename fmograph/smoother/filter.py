@@ -6,6 +6,7 @@ smoother its zero-latency estimate, and the forecasts their propagation step.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
 from math import isfinite, sqrt
@@ -153,8 +154,7 @@ class _Hypothesis:
 
     def confidence_in_last(self, frames: int, conf: np.ndarray) -> float:
         """Mean detector confidence of the measurements taken in the last ``frames`` frames."""
-        taken = [m for m in self.association[-frames:] if m >= 0]
-        return float(np.mean(conf[taken])) if taken else 0.0
+        return mean_confidence(float(conf[m]) for m in self.association[-frames:] if m >= 0)
 
 
 @dataclass(frozen=True)
@@ -228,6 +228,12 @@ def _frame_groups(meas: Measurements) -> dict[int, np.ndarray]:
     starts = np.flatnonzero(np.r_[True, np.diff(frames) != 0])
     ends = np.r_[starts[1:], frames.size]
     return {int(frames[s]): order[s:e] for s, e in zip(starts, ends, strict=True)}
+
+
+def mean_confidence(confidences: Iterable[float]) -> float:
+    """The mean of a track's detector confidences; 0 without any (it then believes in nothing)."""
+    values = list(confidences)
+    return float(np.mean(values)) if values else 0.0
 
 
 TAKEOVER_CONFIDENCE_RATIO = 2.0

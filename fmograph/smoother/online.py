@@ -41,6 +41,7 @@ from fmograph.smoother.filter import (
     TAKEOVER_CONFIDENCE_RATIO,
     Surfaces,
     initial_hypothesis,
+    mean_confidence,
     predict,
 )
 from fmograph.smoother.forecast import Forecast
@@ -179,8 +180,8 @@ class _Tentative:
 
     def confidence_in_last(self, frames: int) -> float:
         """Mean detector confidence of the detections taken in the last ``frames`` frames."""
-        taken = [step.observation.conf for step in self.history[-frames:] if step.observation is not None]
-        return float(np.mean(taken)) if taken else 0.0
+        steps = self.history[-frames:]
+        return mean_confidence(step.observation.conf for step in steps if step.observation is not None)
 
     def missed_twice(self) -> bool:
         return len(self.history) >= 2 and all(step.observation is None for step in self.history[-2:])
@@ -386,7 +387,7 @@ class OnlineSmoother:
             h for h in self._tentatives if h.confirmable(self.options) and self.context.possible(h.x)
         ]
         window_frames = self.options.confirm_window
-        track_confidence = self._track_confidence(window_frames)
+        track_confidence = self._track_confidence()
         if confirmed and (
             self._window is None
             or t - self._window.last_hit_time >= self._switch_after
@@ -430,10 +431,9 @@ class OnlineSmoother:
             return self._no_measurements
         return prepare_measurements(candidates, self._measurement_scene, self.options)
 
-    def _track_confidence(self, frames: int) -> float:
-        """Mean detector confidence of the track's detections in its last ``frames`` frames."""
-        taken = [conf for conf in list(self._recent_confidence)[-frames:] if conf is not None]
-        return float(np.mean(taken)) if taken else 0.0
+    def _track_confidence(self) -> float:
+        """Mean detector confidence of the track's detections in its last ``confirm_window`` frames."""
+        return mean_confidence(conf for conf in self._recent_confidence if conf is not None)
 
     def _follow_track(self, window: TrackWindow, frame: int, t: float, meas: Measurements) -> _Gating:
         """Gate the candidates against the track's prediction; extend its window (unless it ends now)."""
