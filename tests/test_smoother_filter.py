@@ -54,3 +54,41 @@ def test_likely_tracks_drops_the_tracks_the_detector_does_not_believe() -> None:
         assert np.mean(is_ball[rows]) > 0.9
     even = np.ones_like(meas.conf)
     assert len(likely_tracks(segments, even)) == len(segments)
+
+
+# --- seeds next to the plane behind the ball --------------------------------------------------
+
+
+def _one_detection_at(scene: object, depth: float) -> tuple[object, float]:
+    """Measurements of one detection low in the image (the floor a few metres away) with the
+    given depth, and the z-depth of the plane behind that pixel."""
+    from fmograph.camera import background_depth
+
+    cam = scene.camera  # type: ignore[attr-defined]
+    u, v = np.array([cam.cx]), np.array([cam.height - 40.0])
+    detections = Detections.from_arrays(
+        np.array([0]), u, v, fps=cam.fps, w=np.array([8.0]), h=np.array([8.0]), depth=np.array([depth]),
+    )  # fmt: skip
+    behind = float(background_depth(scene, u, v)[0])  # type: ignore[arg-type]
+    return prepare_measurements(detections, scene, SmootherOptions()), behind  # type: ignore[arg-type]
+
+
+def test_a_seed_depth_at_the_plane_behind_is_weighed_as_a_possible_bleed() -> None:
+    from fmograph.sim.scenarios import make_scenario
+    from fmograph.smoother.filter import seed_depth
+
+    scene = make_scenario("1", 0).scene
+    rig, surfaces = pinhole_rig(scene), scene_surfaces(scene)
+    _, behind = _one_detection_at(scene, 1.0)
+    assert 2.0 < behind < 8.0
+    at_wall, _ = _one_detection_at(scene, behind)
+    in_front, _ = _one_detection_at(scene, behind / 2.0)
+    depth_sigma = float(at_wall.depth_sigma[0])  # type: ignore[attr-defined]
+
+    bled = seed_depth(rig, surfaces, at_wall, 0, bleed_rate=0.05)
+    assert not bled.measured and bled.sigma > 5.0 * depth_sigma and bled.z < behind - depth_sigma
+    clear = seed_depth(rig, surfaces, in_front, 0, bleed_rate=0.05)
+    assert clear.measured and abs(clear.sigma - float(in_front.depth_sigma[0])) < 1e-6  # type: ignore[attr-defined]
+    assert abs(clear.z - behind / 2.0) < 0.1  # the surface depth plus the ball's radius
+    trusted = seed_depth(rig, surfaces, at_wall, 0, bleed_rate=0.0)
+    assert trusted.measured and trusted.sigma == depth_sigma and trusted.z > behind

@@ -396,3 +396,49 @@ def test_online_track_follows_the_believed_detection(ball_conf: float, expect_ta
         assert ball_taken >= 30
     else:
         assert ball_taken <= 5
+
+
+# --- a bled depth at the track's start ---------------------------------------------------------
+
+
+@pytest.mark.parametrize(("scenario", "seed"), [("1", 2), ("2", 0)])
+def test_a_first_depth_bled_to_the_wall_does_not_mislead_the_track(scenario: str, seed: int) -> None:
+    """The track's first detection reads the plane behind the ball (stereo saw through it): the
+    seed weighs that depth as a possible bleed, so the true depths after it are not gated out."""
+    from dataclasses import replace
+
+    from fmograph.camera import background_depth
+
+    shot, detections, labels = simulated_case(scenario, seed)
+    first = int(np.flatnonzero(labels.is_true & np.isfinite(detections.depth))[0])
+    depth = np.array(detections.depth, dtype=float)
+    row = slice(first, first + 1)
+    depth[first] = background_depth(shot.scene, detections.u[row], detections.v[row])[0]
+    bled = replace(detections, depth=depth)
+
+    def online_ade(d: Detections) -> float:
+        track = smooth_online(d, shot.scene, lag=0.5)
+        return float(np.mean(np.linalg.norm(track.position - shot.flight.position[track.frame], axis=1)))
+
+    clean, misled = online_ade(detections), online_ade(bled)
+    assert misled <= 1.25 * clean + 0.005, (clean, misled)
+
+
+@pytest.mark.real
+@pytest.mark.skipif(
+    not (REPO.parent / "shared" / "data" / "real" / "tt3d_table_tennis_3d").is_dir(),
+    reason="../shared/data/real is absent",
+)
+def test_online_follows_real_flights_about_as_well_as_batch() -> None:
+    """Real table-tennis flights filmed by the virtual camera: depths that bled to the room behind
+    at a flight's start once sent the online track along the wrong ray depth (mean 21 cm over
+    these 40 flights against batch's 2.2 cm)."""
+    from fmograph.compare import DEFAULT_REAL, real_recordings, score
+
+    recordings, _ = real_recordings(DEFAULT_REAL, limit=40)
+    online, batch = [], []
+    for recording in recordings:
+        for mode, errors in (("online", online), ("batch", batch)):
+            track = smooth(recording.detections, recording.scene, mode=mode)  # type: ignore[arg-type]
+            errors.append(score(track, recording, 0.0)["ade_cm"])
+    assert np.mean(online) <= 2.5 * np.mean(batch), (np.mean(online), np.mean(batch))

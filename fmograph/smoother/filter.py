@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
-from math import isfinite, sqrt
+from math import exp, isfinite, sqrt
 
 import numpy as np
 
@@ -21,6 +21,10 @@ from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import Measurements
 
 NO_PLANE = -1
+# A depth this close (in σ) to the plane behind its pixel may have bled to that plane.
+BLEED_SIGMAS = 3.0
+# A seed's depth enters the track's graph only when it is this unlikely to be a bleed.
+SEED_BLEED_DOUBT = 0.1
 
 
 @dataclass(frozen=True)
@@ -176,38 +180,89 @@ class FilteredSegment:
     the filter missed rather than a hit)."""
 
 
+def _ray(rig: PinholeRig, uv: np.ndarray) -> np.ndarray:
+    """The camera-frame ray through a pixel, scaled to z-depth 1."""
+    return np.array([(uv[0] - rig.cx) / rig.fx, (uv[1] - rig.cy) / rig.fy, 1.0])
+
+
+def _depth_behind(rig: PinholeRig, surfaces: Surfaces, ray_cam: np.ndarray) -> float:
+    """z-depth of the first plane along a camera ray (15 m where it meets none)."""
+    ray_world = rig.rotation @ ray_cam
+    if surfaces.planes:
+        approach = surfaces.normals @ ray_world
+        gap = surfaces.offsets - surfaces.normals @ rig.translation
+        with np.errstate(divide="ignore", invalid="ignore"):
+            reach = gap / approach
+        reach = reach[(approach < 0) & (reach > 0)]
+        if reach.size:
+            return float(np.min(reach))
+    return 15.0
+
+
+def clear_of_background(rig: PinholeRig, surfaces: Surfaces, meas: Measurements, index: int) -> bool:
+    """A measured depth farther than ``BLEED_SIGMAS`` σ in front of the plane behind its pixel:
+    not one that may have bled to that plane."""
+    depth = float(meas.depth[index])
+    if not isfinite(depth):
+        return False
+    behind = _depth_behind(rig, surfaces, _ray(rig, meas.uv[index]))
+    return depth < behind - BLEED_SIGMAS * float(meas.depth_sigma[index])
+
+
+@dataclass(frozen=True)
+class SeedDepth:
+    """Where a seed puts the ball along its ray: z-depth of the centre, its σ, and whether the
+    detection's depth counts as measured (a bleed is unlikely: under ``SEED_BLEED_DOUBT``)."""
+
+    z: float
+    sigma: float
+    measured: bool
+
+
+def seed_depth(
+    rig: PinholeRig, surfaces: Surfaces, meas: Measurements, index: int, bleed_rate: float = 0.0
+) -> SeedDepth:
+    """The seed's depth from one detection.
+
+    Without a depth the centre lies somewhere on the ray between the camera and the first plane
+    it meets: a uniform prior on that stretch, expressed as a Gaussian.  With ``bleed_rate`` > 0
+    a measured depth is either the ball's (Gaussian, σ of the depth) or, with that prior rate, a
+    reading of the plane behind (the ball then anywhere on the stretch): the two-component
+    posterior, moment-matched.  A depth near the plane behind thus seeds a broad prior, and the
+    true depths that follow are not gated out by a seed that took a bled one (an online track
+    cannot revise its start).
+    """
+    ray_cam = _ray(rig, meas.uv[index])
+    z_far = _depth_behind(rig, surfaces, ray_cam)
+    z_near = min(0.5, 0.5 * z_far)
+    span_mean, span_var = 0.5 * (z_near + z_far), (z_far - z_near) ** 2 / 12.0
+    depth = float(meas.depth[index])
+    if not isfinite(depth):
+        return SeedDepth(span_mean, sqrt(span_var), False)
+    z = depth + rig.radius / float(np.linalg.norm(ray_cam))
+    sigma = float(meas.depth_sigma[index])
+    if bleed_rate <= 0.0:
+        return SeedDepth(z, sigma, True)
+    bleed = bleed_rate * exp(-0.5 * ((depth - z_far) / sigma) ** 2) / (sqrt(2.0 * np.pi) * sigma)
+    ball = (1.0 - bleed_rate) / max(z_far - z_near, 1e-6)
+    w = bleed / (bleed + ball)
+    mean = (1.0 - w) * z + w * span_mean
+    var = (1.0 - w) * sigma**2 + w * span_var + w * (1.0 - w) * (z - span_mean) ** 2
+    return SeedDepth(mean, sqrt(var), w < SEED_BLEED_DOUBT)
+
+
 def initial_hypothesis(
     rig: PinholeRig,
     surfaces: Surfaces,
     meas: Measurements,
     index: int,
     options: SmootherOptions,
+    bleed_rate: float = 0.0,
 ) -> _Hypothesis:
-    """A tentative track from one detection: the ray through it, the depth if measured.
-
-    Without depth the centre lies somewhere on the ray between the camera and the first plane
-    it meets: a uniform prior on that stretch, expressed as a Gaussian along the ray.
-    """
-    u, v = meas.uv[index]
-    ray_cam = np.array([(u - rig.cx) / rig.fx, (v - rig.cy) / rig.fy, 1.0])
-    ray_world = rig.rotation @ ray_cam
-    if np.isfinite(meas.depth[index]):
-        ray_length = float(np.linalg.norm(ray_cam))
-        z = float(meas.depth[index]) + rig.radius / ray_length
-        z_sigma = float(meas.depth_sigma[index])
-    else:
-        z_far = 15.0
-        if surfaces.planes:
-            approach = surfaces.normals @ ray_world
-            gap = surfaces.offsets - surfaces.normals @ rig.translation
-            with np.errstate(divide="ignore", invalid="ignore"):
-                reach = gap / approach
-            reach = reach[(approach < 0) & (reach > 0)]
-            if reach.size:
-                z_far = float(np.min(reach))
-        z_near = min(0.5, 0.5 * z_far)
-        z = 0.5 * (z_near + z_far)
-        z_sigma = (z_far - z_near) / np.sqrt(12.0)
+    """A tentative track from one detection: the ray through it at :func:`seed_depth`."""
+    ray_cam = _ray(rig, meas.uv[index])
+    seed = seed_depth(rig, surfaces, meas, index, bleed_rate)
+    z, z_sigma = seed.z, seed.sigma
     position = rig.rotation @ (ray_cam * z) + rig.translation
     pixel_sigma = float(meas.pixel_sigma[index])
     # d p_cam / d(u, v, z): columns scale the pixel σ and the depth σ into space.
@@ -335,8 +390,9 @@ def run_filter(
             floor = TAKEOVER_CONFIDENCE_RATIO * track.confidence_in_last(options.confirm_window, meas.conf)
             fresh = np.flatnonzero(~used & (meas.conf[candidates] >= floor))
         for local in fresh:
-            hyp = initial_hypothesis(rig, surfaces, meas, int(candidates[local]), options)
-            hyp.record(frame, t, int(candidates[local]), bool(np.isfinite(meas.depth[candidates[local]])), -1)
+            index = int(candidates[local])
+            hyp = initial_hypothesis(rig, surfaces, meas, index, options)
+            hyp.record(frame, t, index, bool(np.isfinite(meas.depth[index])), -1)
             tentatives.append(hyp)
         if len(tentatives) > options.max_tentative:
             tentatives.sort(key=lambda h: (h.hits_in_last(options.confirm_window), h.last_hit_time))

@@ -17,6 +17,12 @@ candidates exactly as the batch smoother's filter does; a confirmed one becomes 
 window starts with the hypothesis' frames.  A track ends after ``options.max_gap`` seconds
 without an accepted detection.
 
+A track cannot revise its start, so two rules keep a wrong first depth from steering it: a
+seed weighs a depth near the plane behind the ball as a possible bleed
+(:func:`filter.seed_depth`, a broad prior instead of a sharp wrong one), and a track that keeps
+dropping depths clear of the background gets a shadow hypothesis seeded on them, which takes
+over once it has used ``SHADOW_TAKEOVER_DEPTHS`` of the depths the track dropped.
+
 Output timing: the filtered estimate of a frame exists at that frame (a track's first frames
 at its confirmation, ``Estimate.backfill``).  The lagged estimate of a frame comes with the
 first update at least ``lag`` seconds later; a frame after the track's newest accepted
@@ -40,9 +46,11 @@ from fmograph.smoother.filter import (
     NO_PLANE,
     TAKEOVER_CONFIDENCE_RATIO,
     Surfaces,
+    clear_of_background,
     initial_hypothesis,
     mean_confidence,
     predict,
+    seed_depth,
 )
 from fmograph.smoother.forecast import Forecast
 from fmograph.smoother.gating import CandidateInnovations, candidate_innovations, kalman_step
@@ -77,6 +85,12 @@ ACCEPTED, GATED, OTHER_CANDIDATE, DEPTH_ONLY, OUTSIDE_TRACK = (
 )
 # A tentative hypothesis is dropped this long after its last detection (as in the batch filter).
 TENTATIVE_PATIENCE = 0.1
+# A track that dropped this many clear depths in a row (depths off the plane behind the ball,
+# so not bled) may have started on a wrong depth: a shadow hypothesis then follows the same
+# detections with their depths, and takes over once it has used this many clear depths where
+# the track dropped them.
+SHADOW_AFTER_DROPS = 2
+SHADOW_TAKEOVER_DEPTHS = 3
 # The window keeps this many frame periods beyond the lag, so the lagged state is still inside it.
 WINDOW_MARGIN_FRAMES = 2
 
@@ -197,6 +211,32 @@ class _Tentative:
         return self.history[first:]
 
 
+@dataclass
+class _Shadow:
+    """A re-seed of the track on a depth it dropped, scored against it frame by frame."""
+
+    hypothesis: _Tentative
+    first_frame: int
+    clear_depths: int = 1  # clear depths it used (the seed's included)
+    track_drops: int = 1  # clear depths the track dropped over the same frames
+    own_drops: int = 0  # depths it dropped itself
+
+    def wins(self, options: SmootherOptions) -> bool:
+        return (
+            self.hypothesis.confirmable(options)
+            and self.clear_depths >= SHADOW_TAKEOVER_DEPTHS
+            and self.track_drops >= SHADOW_TAKEOVER_DEPTHS
+            and self.own_drops + 2 <= self.track_drops
+        )
+
+    def hopeless(self, options: SmootherOptions) -> bool:
+        return (
+            self.hypothesis.missed_twice()
+            or self.own_drops >= 2
+            or len(self.hypothesis.history) > 2 * options.confirm_window
+        )
+
+
 def _observation(meas: Measurements, index: int, use_depth: bool, mahalanobis: float) -> Observation:
     has_depth = bool(np.isfinite(meas.depth[index]))
     return Observation(
@@ -245,9 +285,11 @@ def _follow(
 
 
 def _seed(context: OnlineContext, meas: Measurements, index: int, frame: int, t: float) -> _Tentative:
-    start = initial_hypothesis(context.rig, context.surfaces, meas, index, context.options)
+    rig, surfaces, options = context.rig, context.surfaces, context.options
+    start = initial_hypothesis(rig, surfaces, meas, index, options, options.depth_bleed_rate)
     hypothesis = _Tentative(x=start.x, P=start.P, t=t)
-    observation = _observation(meas, index, bool(np.isfinite(meas.depth[index])), float("nan"))
+    measured = seed_depth(rig, surfaces, meas, index, options.depth_bleed_rate).measured
+    observation = _observation(meas, index, measured, float("nan"))
     hypothesis.record(frame, t, NO_PLANE, observation)
     return hypothesis
 
@@ -323,6 +365,8 @@ class OnlineSmoother:
         self._track_count = 0
         self._last: tuple[int, float] | None = None
         self._lost_track = False
+        self._shadow: _Shadow | None = None
+        self._clear_drop_run = 0  # clear depths the track dropped in a row
         self.lost_states = 0
         """States of windows GTSAM failed to update (never output); 0 in every test so far."""
 
@@ -375,6 +419,15 @@ class OnlineSmoother:
                 self._fail_window()
             if gating.chosen >= 0:
                 used[gating.chosen] = True
+            if self._window is not None:
+                self._follow_shadow(frame, t, meas, gating)
+                shadow = self._shadow
+                if shadow is not None and shadow.wins(self.options) and self.context.possible(
+                    shadow.hypothesis.x
+                ):
+                    # The track's unreleased states over the shadow's frames are replaced by its own.
+                    lagged.extend(s for s in self._end_track() if s.frame < shadow.first_frame)
+                    return self._confirm([shadow.hypothesis], frame, t, gating, lagged)
         # Tentative hypotheses run beside the track on the candidates it did not take: after a
         # racquet hit the track loses the ball, and one of them picks it up.
         for hypothesis in self._tentatives:
@@ -467,10 +520,46 @@ class OnlineSmoother:
             self.lost_states += self._window.unreleased
         self._window = None
         self._lost_track = False
+        self._forget_shadow()
+
+    def _forget_shadow(self) -> None:
+        self._shadow = None
+        self._clear_drop_run = 0
+
+    def _follow_shadow(self, frame: int, t: float, meas: Measurements, gating: _Gating) -> None:
+        """Seed, follow and score the shadow hypothesis of a track that keeps dropping depths."""
+        chosen = gating.chosen
+        clear_drop = (
+            chosen >= 0
+            and gating.reasons[chosen] == DEPTH_ONLY
+            and clear_of_background(self.context.rig, self.context.surfaces, meas, chosen)
+        )
+        shadow = self._shadow
+        if shadow is None:
+            if clear_drop:
+                self._clear_drop_run += 1
+            elif chosen >= 0 and gating.depth_used:
+                self._clear_drop_run = 0
+            if self._clear_drop_run >= SHADOW_AFTER_DROPS:
+                self._shadow = _Shadow(_seed(self.context, meas, chosen, frame, t), frame)
+            return
+        # The shadow may take the track's own detection: it is the same ball on another depth.
+        _follow(shadow.hypothesis, frame, t, meas, np.zeros(len(meas), dtype=bool), self.context)
+        taken = shadow.hypothesis.history[-1].observation
+        if taken is not None:
+            if taken.depth_used and clear_of_background(
+                self.context.rig, self.context.surfaces, meas, taken.candidate
+            ):
+                shadow.clear_depths += 1
+            shadow.own_drops += int(taken.depth_dropped)
+        shadow.track_drops += int(clear_drop)
+        if shadow.hopeless(self.options) or not self.context.possible(shadow.hypothesis.x):
+            self._forget_shadow()
 
     def _end_track(self) -> list[StateEstimate]:
         window, self._window = self._window, None
         self._lost_track = False
+        self._forget_shadow()
         if window is None:
             return []
         try:

@@ -27,6 +27,11 @@ class SmootherOptions:
     depth_sigma_per_m2: float = 0.004
     """Stereo depth σ grows with z²: σ_z = z²·σ_disparity/(f·baseline) ≈ 0.004·z² for a ZED 2i."""
 
+    depth_bleed_rate: float = 0.05
+    """Prior fraction of a small ball's depths that read the surface behind it instead (stereo
+    sees through a ball a few pixels wide); the online smoother's seeds weigh a depth near the
+    plane behind by it (``filter.seed_depth``)."""
+
     size_range_sigma_relative: float | None = 0.5
     """Relative σ of the range implied by the box size, for tracks without depth; None: unused."""
 
