@@ -252,3 +252,29 @@ def test_lagged_states_put_the_online_solution_on_the_segment_frames() -> None:
     later = np.arange(27, 53)  # 3 of the segment's 20 frames
     short = batch._Context(None, None, None, None, lagged=replace(track, frame=later, t=later / 60.0))  # type: ignore[arg-type]
     assert batch._lagged_states(short, segment, segment.state) is None
+
+
+# --- the gate against the smoothed track ---------------------------------------------------------
+
+
+def test_a_true_detection_in_the_heavy_tail_is_kept_and_a_far_one_rejected() -> None:
+    """Beyond the 4.3σ prediction gate but within the smoothed track's 6.1σ gate: the ball's own
+    detection (a detector centre off by 5.5σ) is accepted; one 15σ off is still an outlier."""
+    from conftest import make_exact_detections, make_floor_scene, make_parabola_truth
+
+    from fmograph.smoother.options import SmootherOptions
+    from fmograph.smoother.setup import prepare_measurements
+
+    scene = make_floor_scene()
+    truth = make_parabola_truth(scene, np.array([-1.0, -0.5, 5.0]), np.array([4.0, -2.0, 2.0]), 60)
+    exact = make_exact_detections(scene, truth)
+    sigma = float(prepare_measurements(exact, scene, SmootherOptions()).pixel_sigma[30])
+    u = np.array(exact.u, dtype=float)
+    u[30] += 5.5 * sigma  # within the track gate
+    u[40] += 15.0 * sigma  # an outlier
+    detections = replace(exact, u=u)
+
+    verdicts = smooth_batch(detections, scene).verdicts
+    assert verdicts.accepted[30] and not verdicts.accepted[40]
+    narrow = smooth_batch(detections, scene, options=SmootherOptions(track_gate_probability=None)).verdicts
+    assert not narrow.accepted[30] and not narrow.accepted[40]

@@ -923,7 +923,7 @@ def _reassociate(
     new_association = np.full_like(association, -1)
     new_depth = np.zeros_like(depth_used)
     reason = np.full(index.size, "gate", dtype=object)
-    inside = pixel_d2 <= options.gate_pixel
+    inside = pixel_d2 <= options.gate_pixel_track
     order = np.lexsort((pixel_d2, state))
     taken = np.zeros(state.max() + 1 if state.size else 0, dtype=bool)
     for k in order:

@@ -58,6 +58,14 @@ class SmootherOptions:
     Detector centres are heavy-tailed, so a few real detections fall outside; wider gates
     (1 − 1e-7) kept those and fixed two wrong-basin runs in scenario 2 but let distractors into
     rallies (median rally ADE 8 → 12 cm; ``bench/bench_batch.py`` and the README say more)."""
+    track_gate_probability: float | None = 1.0 - 1e-8
+    """The pixel gate against the smoothed track (the batch's re-association, ≈6.1σ); None:
+    ``gate_probability``.  Against a prediction a wide gate lets distractors in, but the
+    smoothed track's covariance is centimetres, and clutter rarely lands that close, while
+    the detector's heavy-tailed centres put a true detection beyond 4.3σ now and then; those
+    count.  Outlier precision in ``bench/bench_batch.py`` (medians of 10 seeds) went from
+    0.84/0.86/0.92/0.87 to 0.97/1.00/1.00/0.93 in scenarios 1/3/5/rallies at the same recall,
+    batch ADE within ±0.2 cm."""
     depth_gate_probability: float = 0.9999
     """A good depth is kept with this probability (≈3.9σ); depths that bled to the court behind
     the ball are also caught by the background test (``batch._reassociate``)."""
@@ -102,6 +110,13 @@ class SmootherOptions:
     @cached_property
     def gate_pixel(self) -> float:
         return float(chdtri(2, 1.0 - self.gate_probability))
+
+    @cached_property
+    def gate_pixel_track(self) -> float:
+        probability = self.track_gate_probability
+        if probability is None:
+            probability = self.gate_probability
+        return float(chdtri(2, 1.0 - probability))
 
     @cached_property
     def gate_depth(self) -> float:
