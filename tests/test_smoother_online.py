@@ -442,3 +442,26 @@ def test_online_follows_real_flights_about_as_well_as_batch() -> None:
             track = smooth(recording.detections, recording.scene, mode=mode)  # type: ignore[arg-type]
             errors.append(score(track, recording, 0.0)["ade_cm"])
     assert np.mean(online) <= 2.5 * np.mean(batch), (np.mean(online), np.mean(batch))
+
+
+@pytest.mark.real
+@pytest.mark.skipif(
+    not (REPO.parent / "shared" / "data" / "real" / "tt3d_table_tennis_3d").is_dir(),
+    reason="../shared/data/real is absent",
+)
+def test_a_shadow_hypothesis_replaces_a_track_that_keeps_dropping_good_depths(monkeypatch) -> None:
+    """Real flight 66: its track starts on depths that lead it astray and then drops the true
+    ones, clear of the background, frame after frame; the shadow seeded on them takes over."""
+    import fmograph.smoother.online as online
+    from fmograph.compare import DEFAULT_REAL, real_recordings, score
+
+    recording = real_recordings(DEFAULT_REAL, limit=67)[0][66]
+
+    def lagged_ade() -> float:
+        track = smooth(recording.detections, recording.scene, mode="online")  # type: ignore[arg-type]
+        return score(track, recording, 0.0)["ade_cm"]
+
+    with_shadow = lagged_ade()
+    monkeypatch.setattr(online, "SHADOW_AFTER_DROPS", 10**9)
+    without = lagged_ade()
+    assert with_shadow < 0.5 * without, (with_shadow, without)
