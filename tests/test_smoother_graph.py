@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from filterpy.kalman import rts_smoother
@@ -88,7 +90,8 @@ def test_graph_matches_rts_smoother_on_linear_gaussian_problem() -> None:
         rng,
         depth_every=2,
         prior=prior,
-        options=SmootherOptions(convergence_tolerance=1e-13),
+        # The configured σ as they are: the RTS smoother knows no a posteriori variance factor.
+        options=SmootherOptions(convergence_tolerance=1e-13, scale_covariance=False),
     )
     solution = solve_segment(problem, states + rng.normal(0, 0.05, states.shape))
     assert solution.converged
@@ -262,3 +265,49 @@ def test_banded_marginals_equal_the_dense_inverse() -> None:
             cov[k], inverse[6 * k : 6 * k + 6, 6 * k : 6 * k + 6], rtol=1e-8, atol=1e-10
         )
     np.testing.assert_allclose(extra_cov, inverse[6 * K :, 6 * K :], rtol=1e-8, atol=1e-10)
+
+
+def _noisy_case(noise_scale: float, seed: int) -> tuple[np.ndarray, SegmentProblem]:
+    """A flight whose process and measurement noise are both ``noise_scale`` × the configured σ."""
+    model = BallisticModel(GRAVITY, drag=0.0, accel_psd=1.0)
+    dt = 1.0 / 60.0
+    t = dt * np.arange(90)
+    rng = np.random.default_rng(500 + seed)
+    Q = model.Q(dt)
+    states = [np.array([-1.0, -0.5, 5.0, 6.0, -3.0, 4.0])]
+    for _ in range(len(t) - 1):
+        states.append(model.propagate(states[-1], dt) + noise_scale * rng.multivariate_normal(np.zeros(6), Q))
+    truth_states = np.array(states)
+    truth = predict_pixel_depth(RIG, truth_states[:, :3])
+    sigma = np.column_stack([np.full(len(t), 1.5), np.full(len(t), 1.5), 0.02 + 0.004 * truth[:, 2] ** 2])
+    problem = SegmentProblem(
+        t=t,
+        meas_state=np.arange(len(t)),
+        meas_uvd=truth + noise_scale * rng.normal(size=truth.shape) * sigma,
+        meas_sigma=sigma,
+        meas_has_depth=np.ones(len(t), dtype=bool),
+        model=model,
+        rig=RIG,
+        surfaces=NO_SURFACES,
+        options=SmootherOptions(),
+    )
+    return truth_states, problem
+
+
+@pytest.mark.parametrize("noise_scale", [1.0, 2.0])
+def test_the_variance_factor_makes_covariances_honest_when_all_noise_is_off(noise_scale: float) -> None:
+    """σ₀² = χ²/redundancy recovers a common noise scale: NEES ≈ 3 with it, 3·scale² without."""
+    scaled, unscaled, factors = [], [], []
+    for seed in range(12):
+        truth, problem = _noisy_case(noise_scale, seed)
+        solution = solve_segment(problem, truth)
+        raw = solve_segment(replace(problem, options=SmootherOptions(scale_covariance=False)), truth)
+        np.testing.assert_allclose(solution.states, raw.states)  # the estimate does not move
+        err = solution.states[:, :3] - truth[:, :3]
+        for covariances, out in ((solution.covariances, scaled), (raw.covariances, unscaled)):
+            cov = covariances[:, :3, :3]
+            out.append(np.mean(np.einsum("ni,ni->n", err, np.linalg.solve(cov, err[..., None])[..., 0])))
+        factors.append(solution.variance_factor)
+    assert abs(np.mean(factors) / noise_scale**2 - 1.0) < 0.25
+    assert 2.0 < np.mean(scaled) < 4.2
+    assert abs(np.mean(unscaled) / (3.0 * noise_scale**2) - 1.0) < 0.4

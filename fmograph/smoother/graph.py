@@ -73,6 +73,7 @@ class SegmentSolution:
     iterations: int = 0
     converged: bool = False
     motion_chi2: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K−1,) per interval
+    variance_factor: float = 1.0  # σ₀² that scaled the covariances (see :func:`variance_factor`)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -817,8 +818,35 @@ def _attach_covariances(problem: SegmentProblem, solution: SegmentSolution, lin:
             continue
     else:
         raise RuntimeError("the track's information matrix is singular even with regularisation")
-    solution.covariances = covariances
+    shared = 0 if extra_cov is None else int(extra_cov.shape[0])
+    factor = variance_factor(lin, K, shared) if problem.options.scale_covariance else 1.0
+    if problem.robust_scale is not None:
+        factor = 1.0  # IRLS weights are not noise levels: the robust pass keeps the prior σ
+    solution.variance_factor = factor
+    solution.covariances = factor * covariances
     surface_covariance = np.full((solution.surface.shape[0], 2, 2), np.nan)
     for plane, cov in surface_cov.items():
-        surface_covariance[plane] = cov
+        surface_covariance[plane] = factor * cov
     solution.surface_covariance = surface_covariance
+
+
+VARIANCE_FACTOR_PRIOR_DOF = 30.0
+"""Degrees of freedom the configured noise levels are worth in :func:`variance_factor`."""
+VARIANCE_FACTOR_RANGE = (0.1, 10.0)
+
+
+def variance_factor(lin: _Linearised, states: int, shared: int) -> float:
+    """A posteriori variance factor of a Gaussian solve: χ² over its redundancy.
+
+    Least squares gives the estimate's covariance as σ₀²·H⁻¹ with σ₀² = Ω/(n − u) when the noise
+    levels are known only up to a common factor (Ω the whitened cost at the solution, n rows,
+    u = 6·K + shared unknowns); the estimate itself does not depend on that factor.  Short
+    tracks estimate it poorly, so it is shrunk towards 1 as if the configured σ were
+    ``VARIANCE_FACTOR_PRIOR_DOF`` earlier degrees of freedom (the conjugate inverse-gamma
+    prior's posterior mean).  A camera noisier than configured widens the covariances, a
+    cleaner one narrows them.
+    """
+    rows = float(np.sum(lin.unary_rows) + np.sum(lin.pair_rows) + lin.bound_b.size)
+    redundancy = max(rows - 6.0 * states - shared, 0.0)
+    factor = (lin.cost + VARIANCE_FACTOR_PRIOR_DOF) / (redundancy + VARIANCE_FACTOR_PRIOR_DOF)
+    return float(np.clip(factor, *VARIANCE_FACTOR_RANGE))
