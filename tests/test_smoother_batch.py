@@ -278,3 +278,16 @@ def test_a_true_detection_in_the_heavy_tail_is_kept_and_a_far_one_rejected() -> 
     assert verdicts.accepted[30] and not verdicts.accepted[40]
     narrow = smooth_batch(detections, scene, options=SmootherOptions(track_gate_probability=None)).verdicts
     assert not narrow.accepted[30] and not narrow.accepted[40]
+
+
+def test_the_track_reports_covariances_scaled_by_the_variance_factor(corner_shot) -> None:
+    """The factor scales what the track reports, not the estimate or its association."""
+    from fmograph.smoother.options import SmootherOptions
+
+    shot, detections, _ = corner_shot
+    scaled = smooth_batch(detections, shot.scene)
+    raw = smooth_batch(detections, shot.scene, options=SmootherOptions(scale_covariance=False))
+    np.testing.assert_array_equal(scaled.position, raw.position)
+    np.testing.assert_array_equal(scaled.verdicts.accepted, raw.verdicts.accepted)
+    ratio = scaled.covariance[:, 0, 0] / raw.covariance[:, 0, 0]
+    assert np.allclose(ratio, ratio[0]) and abs(ratio[0] - 1.0) > 0.05  # one factor, not 1 here

@@ -304,7 +304,9 @@ def test_the_variance_factor_makes_covariances_honest_when_all_noise_is_off(nois
         raw = solve_segment(replace(problem, options=SmootherOptions(scale_covariance=False)), truth)
         np.testing.assert_allclose(solution.states, raw.states)  # the estimate does not move
         err = solution.states[:, :3] - truth[:, :3]
-        for covariances, out in ((solution.covariances, scaled), (raw.covariances, unscaled)):
+        assert raw.variance_factor == 1.0
+        reported = solution.variance_factor * solution.covariances
+        for covariances, out in ((reported, scaled), (raw.covariances, unscaled)):
             cov = covariances[:, :3, :3]
             out.append(np.mean(np.einsum("ni,ni->n", err, np.linalg.solve(cov, err[..., None])[..., 0])))
         factors.append(solution.variance_factor)

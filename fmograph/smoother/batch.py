@@ -135,7 +135,7 @@ def smooth_batch(
                 t=segment.t,
                 position=sol.states[:, :3],
                 velocity=sol.states[:, 3:],
-                covariance=sol.covariances,
+                covariance=sol.variance_factor * sol.covariances,
                 status=status,
                 track_id=np.full(frames.shape, track_id),
             )
@@ -149,7 +149,7 @@ def smooth_batch(
                 replace(model, drag=sol.drag),
                 replace(ctx.surfaces, restitution=sol.surface[:, 0], friction=sol.surface[:, 1]),
                 sol.states[-1],
-                sol.covariances[-1],
+                sol.variance_factor * sol.covariances[-1],
                 float(segment.t[-1]),
                 forecast,
                 1.0 / scene.camera.fps,

@@ -73,7 +73,9 @@ class SegmentSolution:
     iterations: int = 0
     converged: bool = False
     motion_chi2: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K−1,) per interval
-    variance_factor: float = 1.0  # σ₀² that scaled the covariances (see :func:`variance_factor`)
+    variance_factor: float = 1.0
+    """σ₀² of the solve (:func:`variance_factor`): what the track reports is σ₀²·covariances.
+    ``covariances`` stay at the configured σ, for which the batch's χ² gates are set."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -819,14 +821,13 @@ def _attach_covariances(problem: SegmentProblem, solution: SegmentSolution, lin:
     else:
         raise RuntimeError("the track's information matrix is singular even with regularisation")
     shared = 0 if extra_cov is None else int(extra_cov.shape[0])
-    factor = variance_factor(lin, K, shared) if problem.options.scale_covariance else 1.0
-    if problem.robust_scale is not None:
-        factor = 1.0  # IRLS weights are not noise levels: the robust pass keeps the prior σ
-    solution.variance_factor = factor
-    solution.covariances = factor * covariances
+    if problem.options.scale_covariance and problem.robust_scale is None:
+        # IRLS weights are not noise levels: a robust solve keeps the factor at 1.
+        solution.variance_factor = variance_factor(lin, K, shared)
+    solution.covariances = covariances
     surface_covariance = np.full((solution.surface.shape[0], 2, 2), np.nan)
     for plane, cov in surface_cov.items():
-        surface_covariance[plane] = factor * cov
+        surface_covariance[plane] = cov
     solution.surface_covariance = surface_covariance
 
 

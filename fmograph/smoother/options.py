@@ -103,9 +103,10 @@ class SmootherOptions:
     same whitened factors as a ``gtsam.GaussianFactorGraph`` of ``JacobianFactor``s, eliminated by
     GTSAM's multifrontal solver (the reference; both agree to round-off)."""
     scale_covariance: bool = True
-    """Scale each batch track's covariances by its a posteriori variance factor (χ² over the
-    redundancy, ``graph.variance_factor``): honest covariances on a camera whose noise differs
-    from the configured one.  The estimate does not change."""
+    """Scale the covariances each batch track reports by its a posteriori variance factor (χ²
+    over the redundancy, ``graph.variance_factor``): honest covariances on a camera whose noise
+    differs from the configured one.  The estimate, and the batch's gates (set for the
+    configured σ), do not change."""
     max_iterations: int = 15
     max_outer_iterations: int = 4
     convergence_tolerance: float = 1e-5
