@@ -21,6 +21,7 @@ from conftest import (
 )
 
 from fmograph import cli
+from fmograph.compare import DEFAULT_REAL
 from fmograph.errors import InputError
 from fmograph.io.detections import write_detections
 from fmograph.io.scene import write_scene
@@ -40,6 +41,7 @@ from fmograph.smoother.online import (
 from fmograph.smoother.options import SmootherOptions
 
 REPO = Path(__file__).resolve().parents[1]
+WITHOUT_REAL = pytest.mark.skipif(not DEFAULT_REAL.is_dir(), reason="../shared/data/real is absent")
 
 
 def _clean_case(frames: int = 90, seed: int = 0) -> tuple[Scene, Truth, Detections]:
@@ -425,15 +427,12 @@ def test_a_first_depth_bled_to_the_wall_does_not_mislead_the_track(scenario: str
 
 
 @pytest.mark.real
-@pytest.mark.skipif(
-    not (REPO.parent / "shared" / "data" / "real" / "tt3d_table_tennis_3d").is_dir(),
-    reason="../shared/data/real is absent",
-)
+@WITHOUT_REAL
 def test_online_follows_real_flights_about_as_well_as_batch() -> None:
     """Real table-tennis flights filmed by the virtual camera: depths that bled to the room behind
     at a flight's start once sent the online track along the wrong ray depth (mean 21 cm over
     these 40 flights against batch's 2.2 cm)."""
-    from fmograph.compare import DEFAULT_REAL, real_recordings, score
+    from fmograph.compare import real_recordings, score
 
     recordings, _ = real_recordings(DEFAULT_REAL, limit=40)
     online, batch = [], []
@@ -445,15 +444,12 @@ def test_online_follows_real_flights_about_as_well_as_batch() -> None:
 
 
 @pytest.mark.real
-@pytest.mark.skipif(
-    not (REPO.parent / "shared" / "data" / "real" / "tt3d_table_tennis_3d").is_dir(),
-    reason="../shared/data/real is absent",
-)
+@WITHOUT_REAL
 def test_a_shadow_hypothesis_replaces_a_track_that_keeps_dropping_good_depths(monkeypatch) -> None:
     """Real flight 66: its track starts on depths that lead it astray and then drops the true
     ones, clear of the background, frame after frame; the shadow seeded on them takes over."""
     import fmograph.smoother.online as online
-    from fmograph.compare import DEFAULT_REAL, real_recordings, score
+    from fmograph.compare import real_recordings, score
 
     recording = real_recordings(DEFAULT_REAL, limit=67)[0][66]
 

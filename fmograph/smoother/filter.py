@@ -257,11 +257,13 @@ def initial_hypothesis(
     meas: Measurements,
     index: int,
     options: SmootherOptions,
-    bleed_rate: float = 0.0,
+    seed: SeedDepth | None = None,
 ) -> _Hypothesis:
-    """A tentative track from one detection: the ray through it at :func:`seed_depth`."""
+    """A tentative track from one detection: the ray through it at ``seed``
+    (:func:`seed_depth`; by default the detection's depth as measured)."""
     ray_cam = _ray(rig, meas.uv[index])
-    seed = seed_depth(rig, surfaces, meas, index, bleed_rate)
+    if seed is None:
+        seed = seed_depth(rig, surfaces, meas, index)
     z, z_sigma = seed.z, seed.sigma
     position = rig.rotation @ (ray_cam * z) + rig.translation
     pixel_sigma = float(meas.pixel_sigma[index])

@@ -286,10 +286,10 @@ def _follow(
 
 def _seed(context: OnlineContext, meas: Measurements, index: int, frame: int, t: float) -> _Tentative:
     rig, surfaces, options = context.rig, context.surfaces, context.options
-    start = initial_hypothesis(rig, surfaces, meas, index, options, options.depth_bleed_rate)
+    seed = seed_depth(rig, surfaces, meas, index, options.depth_bleed_rate)
+    start = initial_hypothesis(rig, surfaces, meas, index, options, seed)
     hypothesis = _Tentative(x=start.x, P=start.P, t=t)
-    measured = seed_depth(rig, surfaces, meas, index, options.depth_bleed_rate).measured
-    observation = _observation(meas, index, measured, float("nan"))
+    observation = _observation(meas, index, seed.measured, float("nan"))
     hypothesis.record(frame, t, NO_PLANE, observation)
     return hypothesis
 
@@ -421,10 +421,8 @@ class OnlineSmoother:
                 used[gating.chosen] = True
             if self._window is not None:
                 self._follow_shadow(frame, t, meas, gating)
-                shadow = self._shadow
-                if shadow is not None and shadow.wins(self.options) and self.context.possible(
-                    shadow.hypothesis.x
-                ):
+                shadow = self._shadow  # a shadow that left the room is already forgotten
+                if shadow is not None and shadow.wins(self.options):
                     # The track's unreleased states over the shadow's frames are replaced by its own.
                     lagged.extend(s for s in self._end_track() if s.frame < shadow.first_frame)
                     return self._confirm([shadow.hypothesis], frame, t, gating, lagged)
