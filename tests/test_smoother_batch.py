@@ -186,7 +186,6 @@ def test_prune_hits_takes_out_a_hit_the_flight_does_not_need_and_keeps_a_real_on
             prepare_measurements(detections, shot.scene, options), shot.scene, options,
             batch.scene_surfaces(shot.scene),
         )
-        truth = shot_truth(shot)
         track = smooth_batch(detections, shot.scene)
         longest = max(np.unique(track.track_id), key=lambda i: np.sum(track.track_id == i))
         rows = track.track_id == longest
@@ -204,24 +203,39 @@ def test_prune_hits_takes_out_a_hit_the_flight_does_not_need_and_keeps_a_real_on
         depth = np.zeros(association.shape, bool)
         depth[association >= 0] = np.isfinite(ctx.meas.depth[association[association >= 0]])
         problem = batch._problem(ctx, segment, association, depth)
-        return shot, truth, segment, problem
+        return shot, ctx, segment, problem
 
-    shot, _, segment, problem = solved("1", 0)
+    shot, ctx, segment, problem = solved("1", 0)
     kinds = np.zeros(len(segment.t) - 1, dtype=int)
     kinds[len(kinds) // 2] = HIT
     with_spurious = solve_segment(problem, segment.state, kinds, with_covariance=False)
     assert np.sum(with_spurious.kinds == HIT) == 1
-    assert np.sum(batch._prune_hits(problem, with_spurious).kinds == HIT) == 0
+    assert np.sum(batch._prune_hits(problem, with_spurious, ctx).kinds == HIT) == 0
 
-    shot, _, segment, problem = solved("rally", 0)
+    shot, ctx, segment, problem = solved("rally", 0)
     true_hits = [e.t for e in shot.flight.events if e.plane == "hit" and segment.t[0] < e.t < segment.t[-1]]
     assert true_hits
     kinds = np.zeros(len(segment.t) - 1, dtype=int)
     for t_hit in true_hits:
         kinds[int(np.searchsorted(segment.t, t_hit)) - 1] = HIT
     solution = solve_segment(problem, segment.state, kinds, with_covariance=False)
-    kept = np.sum(batch._prune_hits(problem, solution).kinds == HIT)
+    kept = np.sum(batch._prune_hits(problem, solution, ctx).kinds == HIT)
     assert kept == np.sum(solution.kinds == HIT) == len(true_hits)
+
+
+def test_a_hit_standing_in_for_bounces_across_a_depthless_stretch_is_pruned() -> None:
+    """Scenario 5, seed 5 with the sensor's depth dropout: the filter loses the ball three times
+    around a front-wall, floor and side-wall sequence it saw without depth, and each loss becomes a
+    hit; between them the range is free and the robust pass flies the ball metres short of the
+    wall.  Pruning must try the no-hit reading from the settled side carried across (the old test
+    from the hit-shaped states kept every hit: 155 cm ADE)."""
+    from fmograph.metrics import ade
+
+    shot, detections, _ = simulated_case("5", 5, NoiseParams(depth_dropout="sensor"))
+    track = smooth_batch(detections, shot.scene)
+    assert ade(track, shot_truth(shot)) < 0.2
+    hits = [b for b in track.bounces if b.plane == "hit"]
+    assert len(hits) <= 1
 
 
 def test_lagged_states_put_the_online_solution_on_the_segment_frames() -> None:

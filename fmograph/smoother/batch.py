@@ -424,7 +424,7 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
         if np.any(plan.kinds == HIT):
             robust = _with_hits(robust_problem, robust, plan)
     if np.any(robust.kinds == HIT):
-        plan = _prune_hits(robust_problem, robust)
+        plan = _prune_hits(robust_problem, robust, ctx)
         if np.sum(plan.kinds == HIT) < np.sum(robust.kinds == HIT):
             robust = _with_hits(robust_problem, robust, plan)
     kinds = np.where(robust.kinds == HIT, HIT, 0)
@@ -1138,7 +1138,7 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan
     return plan
 
 
-def _prune_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan:
+def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Context) -> _HitPlan:
     """Take out the hits the data no longer need (backward elimination, BIC on a local window).
 
     Hits come from filter junctions and from a greedy search, each decided before the others'
@@ -1158,10 +1158,44 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan:
         trial_kinds = kinds[a:b].copy()
         trial_kinds[hit - a] = 0
         without = solve_segment(local, states, trial_kinds, initial_planes=planes, with_covariance=False)
+        # The states around a hit were shaped by it: where it stands in for a bounce (or a range)
+        # the track got wrong, the no-hit reading is only found from one side carried across.
+        for forward, bounded in ((True, False), (False, False), (True, True), (False, True)):
+            carried = _carried_across(ctx, problem.t, plan.states, kinds, (a, b), hit, forward, bounded)
+            other = solve_segment(local, carried, trial_kinds, with_covariance=False)
+            if other.chi2 < without.chi2:
+                without = other
         if without.chi2 <= with_hit.chi2 + penalty:
             kinds[hit] = 0
             plan.splice(a, without)
     return plan
+
+
+def _carried_across(
+    ctx: _Context,
+    t: np.ndarray,
+    states: np.ndarray,
+    kinds: np.ndarray,
+    window: tuple[int, int],
+    hit: int,
+    forward: bool,
+    bounded: bool,
+) -> np.ndarray:
+    """The window's states (``window`` = states a..b) with the side before the hit interval
+    carried forwards through it (``forward``), or the side after it carried backwards, by the
+    motion and bounce model; ``bounded`` stops at the window's other hits, else the flight runs
+    to the window's edge (those hits may be standing in for bounces too)."""
+    a, b = window
+    carried = states[a : b + 1].copy()
+    others = np.flatnonzero(kinds[a:b] == HIT) + a
+    others = others[(others != hit) & bounded]
+    if forward:
+        first, last, anchor = hit, int(min(others[others > hit], default=b)), 0
+    else:
+        first, last, anchor = int(max(others[others < hit] + 1, default=a)), hit + 1, -1
+    span = slice(first, last + 1)
+    carried[first - a : last + 1 - a] = _propagated(ctx, states[span], t[span], anchor)
+    return carried
 
 
 TRIAL_ITERATIONS = 6
