@@ -238,6 +238,18 @@ def test_a_hit_standing_in_for_bounces_across_a_depthless_stretch_is_pruned() ->
     assert len(hits) <= 1
 
 
+def test_a_stretch_that_contradicts_its_depths_is_relaunched_from_them() -> None:
+    """Rally 0 with the sensor's depth dropout: after the hit at frame 30 the ball flies to the
+    front wall with no depth for 20 frames, and every whole-track start takes it for a lob metres
+    short of the wall; the depths on its way back contradict that.  The stretch re-launched from
+    its depth points must win (it was 43 cm ADE over the rally without the repair)."""
+    from fmograph.metrics import ade
+
+    shot, detections, _ = simulated_case("rally", 0, NoiseParams(depth_dropout="sensor"))
+    track = smooth_batch(detections, shot.scene)
+    assert ade(track, shot_truth(shot)) < 0.25
+
+
 def test_lagged_states_put_the_online_solution_on_the_segment_frames() -> None:
     """The online start: online rows replace the filter's states at their frames (forecast rows
     never), the filter's states stay elsewhere, and too little overlap gives no start."""

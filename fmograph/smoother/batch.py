@@ -22,6 +22,7 @@ from fmograph.smoother.filter import (
 from fmograph.smoother.forecast import forecast_states
 from fmograph.smoother.gating import candidate_innovations
 from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, solve_segment
+from fmograph.smoother.launch import LAUNCH_STATES, fitted_state, launch_velocity
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.reverse import FLIP, reverse_filter, time_reversed
 from fmograph.smoother.setup import (
@@ -423,10 +424,10 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
         plan = _search_hits(robust_problem, robust)
         if np.any(plan.kinds == HIT):
             robust = _with_hits(robust_problem, robust, plan)
-    if np.any(robust.kinds == HIT):
-        plan = _prune_hits(robust_problem, robust, ctx)
-        if np.sum(plan.kinds == HIT) < np.sum(robust.kinds == HIT):
-            robust = _with_hits(robust_problem, robust, plan)
+    robust = _pruned(ctx, robust_problem, robust)
+    repaired = _repair_depth_runs(ctx, robust_problem, segment, robust, association)
+    if repaired is not robust:
+        robust = _pruned(ctx, robust_problem, repaired)
     kinds = np.where(robust.kinds == HIT, HIT, 0)
     planes, states = robust.planes, robust.states
     association, depth_used, *_ = _reassociate(ctx, segment, robust, association, all_depth)
@@ -571,6 +572,129 @@ def _repair_heads(
         if best > 0:
             states[start : end + 1] = solved[best].states
     return states
+
+
+REPAIR_MIN_DEPTHS = 4
+"""Depths the track leaves outside their gate, close together, that make a stretch worth
+re-solving from the depths themselves."""
+REPAIR_JOIN_STATES = 15
+REPAIR_MARGIN_STATES = 10
+REPAIR_REACH_STATES = 40
+
+
+def _repair_depth_runs(
+    ctx: _Context,
+    problem: SegmentProblem,
+    segment: FilteredSegment,
+    solution: SegmentSolution,
+    association: np.ndarray,
+) -> SegmentSolution:
+    """Re-solve each stretch where the track contradicts several measured depths from flights
+    launched by those depths (``_launch_starts``); keep a re-solve where the whole track then
+    explains the data better (truncated χ², hits charged).
+
+    The starts of the robust pass are whole-track: one can be right in one stretch and wrong in
+    the next, and a pixel-only start that went the wrong way along the rays (a lob instead of a
+    drive to the front wall) is consistent in the image, so only the depths it throws away tell.
+    """
+    residual, _ = pixel_depth_residual(problem.rig, solution.states[problem.meas_state], problem.meas_uvd)
+    whitened2 = (residual[:, 2] / problem.meas_sigma[:, 2]) ** 2
+    has_depth = problem.meas_has_depth
+    contradicted = problem.meas_state[has_depth & (whitened2 > ctx.options.gate_depth)]
+    agreeing = problem.meas_state[has_depth & (whitened2 <= ctx.options.gate_depth)]
+    if contradicted.size < REPAIR_MIN_DEPTHS:
+        return solution
+    point_state, points = _depth_points(ctx, association)
+    groups = np.split(contradicted, np.flatnonzero(np.diff(contradicted) > REPAIR_JOIN_STATES) + 1)
+    for group in groups:
+        if group.size < REPAIR_MIN_DEPTHS:
+            continue
+        # The track may have gone wrong anywhere since the last depth it agrees with: the window
+        # reaches back to it and on to the next (at most REPAIR_REACH_STATES further).
+        first, last = int(group[0]), int(group[-1])
+        before = agreeing[(agreeing < first) & (agreeing >= first - REPAIR_REACH_STATES)]
+        after = agreeing[(agreeing > last) & (agreeing <= last + REPAIR_REACH_STATES)]
+        a = max(0, int(before[-1] if before.size else first) - REPAIR_MARGIN_STATES)
+        b = min(len(problem.t) - 1, int(after[0] if after.size else last) + REPAIR_MARGIN_STATES)
+        local = _window(problem, a, b)
+        if local is None:
+            continue
+        kinds = np.where(solution.kinds[a:b] == HIT, HIT, 0)
+        current = solve_segment(
+            local, solution.states[a : b + 1], kinds, initial_planes=solution.planes[a:b],
+            with_covariance=False,
+        )
+        best, best_cost = None, _truncated_cost(local, current)
+        stretch = (max(a, first - REPAIR_MARGIN_STATES), min(b, last + REPAIR_MARGIN_STATES))
+        for start in _launch_starts(
+            ctx, problem.t, solution, (a, b), stretch, (before, after), (point_state, points)
+        ):
+            trial = solve_segment(local, start, kinds, with_covariance=False)
+            cost = _truncated_cost(local, trial)
+            if cost < best_cost:
+                best, best_cost = trial, cost
+        if best is None:
+            continue
+        plan = _HitPlan.start(solution)
+        plan.splice(a, best)
+        solution = _with_hits(problem, solution, plan)
+    return solution
+
+
+def _depth_points(ctx: _Context, association: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The state index and ball-centre 3D point of every associated detection with a depth."""
+    meas = ctx.meas
+    rows = np.flatnonzero(association >= 0)
+    rows = rows[np.isfinite(meas.depth[association[rows]])]
+    m = association[rows]
+    centre = centre_depth_from_surface(ctx.scene, meas.uv[m, 0], meas.uv[m, 1], meas.depth[m])
+    return rows, unproject(ctx.scene, meas.uv[m, 0], meas.uv[m, 1], centre)
+
+
+def _launch_starts(
+    ctx: _Context,
+    t: np.ndarray,
+    solution: SegmentSolution,
+    window: tuple[int, int],
+    stretch: tuple[int, int],
+    agreeing: tuple[np.ndarray, np.ndarray],
+    depth_points: tuple[np.ndarray, np.ndarray],
+) -> list[np.ndarray]:
+    """Starts for the window's states (a..b), each one flight through the motion and bounce model
+    from a launch state: the last state before the stretch that agrees with its depths (or the
+    far side of a hit in the window: its position is the track's, its velocity the stretch's)
+    carried forwards with the velocity of the depth points after it; the first after the stretch
+    (or the near side of a hit) carried backwards likewise; and the state the stretch's own depth
+    points fit best, carried both ways."""
+    a, b = window
+    before, after = agreeing
+    point_state, points = depth_points
+    gravity = np.asarray(ctx.scene.gravity)
+    states = solution.states
+    hits = np.flatnonzero(solution.kinds[a:b] == HIT) + a
+    launches: list[tuple[int, np.ndarray | None, int]] = []
+    for direction, anchors in ((1, (*before[-1:], *hits)), (-1, (*after[:1], *(hits + 1)))):
+        for anchor in map(int, anchors):
+            launched = launch_velocity(gravity, t, states[anchor, :3], anchor, point_state, points, direction)
+            launches.append((anchor, launched, direction))
+    inside = point_state[(point_state >= a) & (point_state <= b)]
+    if inside.size:
+        support = np.array([np.sum(np.abs(inside - k) <= LAUNCH_STATES // 2) for k in inside])
+        anchor = int(inside[int(np.argmax(support))])
+        launches.append((anchor, fitted_state(gravity, t, anchor, point_state, points), 0))
+    starts = []
+    for anchor, launched, direction in launches:
+        if launched is None:
+            continue
+        # One-sided flights run through the stretch only: beyond it the track agrees with its
+        # depths, and a long flight drifts off it.
+        spans = {1: (anchor, max(anchor, stretch[1])), -1: (min(anchor, stretch[0]), anchor), 0: (a, b)}
+        lo, hi = spans[direction]
+        start = states[a : b + 1].copy()
+        flight = np.repeat(launched[None], hi - lo + 1, axis=0)
+        start[lo - a : hi + 1 - a] = _propagated(ctx, flight, t[lo : hi + 1], anchor - lo)
+        starts.append(start)
+    return starts
 
 
 def _with_hits(problem: SegmentProblem, solution: SegmentSolution, plan: _HitPlan) -> SegmentSolution:
@@ -729,14 +853,9 @@ def _depth_initial_states(
 ) -> np.ndarray | None:
     """States from the associated detections' own 3D points: a running median over 7 frames
     (robust to bled depths), gaps interpolated, velocity by central differences."""
-    meas = ctx.meas
-    rows = np.flatnonzero(association >= 0)
-    rows = rows[np.isfinite(meas.depth[association[rows]])]
+    rows, points = _depth_points(ctx, association)
     if rows.size < 5:
         return None
-    m = association[rows]
-    centre = centre_depth_from_surface(ctx.scene, meas.uv[m, 0], meas.uv[m, 1], meas.depth[m])
-    points = unproject(ctx.scene, meas.uv[m, 0], meas.uv[m, 1], centre)
     half = 3
     smoothed = np.array(
         [np.median(points[max(0, i - half) : i + half + 1], axis=0) for i in range(rows.size)]
@@ -1169,6 +1288,16 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Contex
             kinds[hit] = 0
             plan.splice(a, without)
     return plan
+
+
+def _pruned(ctx: _Context, problem: SegmentProblem, solution: SegmentSolution) -> SegmentSolution:
+    """``solution`` re-solved without the hits ``_prune_hits`` takes out, if that explains it better."""
+    if not np.any(solution.kinds == HIT):
+        return solution
+    plan = _prune_hits(problem, solution, ctx)
+    if np.sum(plan.kinds == HIT) < np.sum(solution.kinds == HIT):
+        return _with_hits(problem, solution, plan)
+    return solution
 
 
 def _carried_across(
