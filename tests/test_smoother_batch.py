@@ -250,6 +250,19 @@ def test_a_stretch_that_contradicts_its_depths_is_relaunched_from_them() -> None
     assert ade(track, shot_truth(shot)) < 0.25
 
 
+def test_an_outlying_detection_loses_its_box_range_bound_with_its_pixel() -> None:
+    """Scenario 4, seed 0: the ball flies out of view near the camera for 20 frames while a
+    small clutter blob is associated in the robust pass.  Its small box bounds the range metres
+    beyond the true flight, and a hard bound ruled that flight out, leaving a hit to reach it
+    (25 cm ADE); weighted like the blob's pixel, the bound goes with the outlier."""
+    from fmograph.metrics import ade
+
+    shot, detections, _ = simulated_case("4", 0)
+    track = smooth_batch(detections, shot.scene)
+    assert ade(track, shot_truth(shot)) < 0.12
+    assert not [b for b in track.bounces if b.plane == "hit"]
+
+
 def test_lagged_states_put_the_online_solution_on_the_segment_frames() -> None:
     """The online start: online rows replace the filter's states at their frames (forecast rows
     never), the filter's states stay elsewhere, and too little overlap gives no start."""

@@ -174,6 +174,7 @@ def linearise(
     r[no_depth, 2] = 0.0
     J[no_depth, 2, :] = 0.0
     unary_rows = np.where(problem.meas_has_depth, 3, 2)
+    box_weight = None
     if problem.robust_scale is not None:
         # Cauchy IRLS, pixel pair and depth as separate terms, so a depth that bled to the wall
         # is down-weighted without losing its pixel.  Cost uses ρ(s) = c²·log(1 + s/c²).
@@ -185,6 +186,9 @@ def linearise(
         root_w[:, 1] = root_w[:, 0]
         root_w[:, 2] = np.sqrt(1.0 / (1.0 + depth_s / c2))
         measurement_cost = float(np.sum(c2 * np.log1p(pixel_s / c2)) + np.sum(c2 * np.log1p(depth_s / c2)))
+        # A box's range bound is that detection's: an outlying detection loses it with its pixel.
+        box_weight = np.ones(K)
+        box_weight[m_idx] = root_w[:, 0]
         r = r * root_w
         J = J * root_w[:, :, None]
     else:
@@ -241,7 +245,7 @@ def linearise(
     pair_A_drag = _whiten(whitening, pair_A_drag)
     pair_b = -_whiten(whitening, pair_b)
     interval_chi2 = np.einsum("ni,ni->n", pair_b, pair_b)
-    bound_keys, bound_A, bound_b = _volume_bounds(problem, states)
+    bound_keys, bound_A, bound_b = _volume_bounds(problem, states, box_weight)
     cost = measurement_cost + float(np.sum(interval_chi2)) + float(np.sum(bound_b**2))
     cost += _prior_cost(problem, states, surface, drag, planes, kinds)
     return _Linearised(
@@ -275,7 +279,9 @@ MIN_RANGE = 0.3
 """Nearest z-depth (m) a tracked ball can have in front of the camera."""
 
 
-def _volume_bounds(problem: SegmentProblem, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _volume_bounds(
+    problem: SegmentProblem, states: np.ndarray, box_weight: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Hinge terms for states outside the playing volume or behind/at the camera.
 
     Without depth the range along each ray is only weakly observed, and a track can slide
@@ -301,9 +307,10 @@ def _volume_bounds(problem: SegmentProblem, states: np.ndarray) -> tuple[np.ndar
         z = states[:, :3] @ axis - float(axis @ problem.rig.translation)
         near = np.flatnonzero(np.isfinite(problem.min_range) & (z < problem.min_range))
         if near.size:
+            weight = np.ones(near.size) if box_weight is None else box_weight[near]
             A_near = np.zeros((near.size, 1, 6))
-            A_near[:, 0, :3] = axis / VOLUME_SIGMA
-            b_near = -((z[near] - problem.min_range[near]) / VOLUME_SIGMA)[:, None]
+            A_near[:, 0, :3] = axis * (weight / VOLUME_SIGMA)[:, None]
+            b_near = -((z[near] - problem.min_range[near]) * weight / VOLUME_SIGMA)[:, None]
             state_index = np.concatenate([state_index, near])
             A = np.concatenate([A, A_near])
             b = np.concatenate([b, b_near])
