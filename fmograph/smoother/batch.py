@@ -1268,6 +1268,9 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Contex
     kinds = plan.kinds
     kinds[kinds == BOUNCE] = 0
     penalty = _hit_penalty(problem)
+    residual, _ = pixel_depth_residual(problem.rig, solution.states[problem.meas_state], problem.meas_uvd)
+    pixel_d2 = np.sum((residual[:, :2] / problem.meas_sigma[:, :2]) ** 2, axis=1)
+    explained = problem.meas_state[pixel_d2 <= problem.options.gate_pixel]
     for hit in np.flatnonzero(kinds == HIT):
         a, b, local = _trial_window(problem, hit, hit)
         if local is None:
@@ -1280,11 +1283,15 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Contex
         # The states around a hit were shaped by it: where it stands in for a bounce (or a range)
         # the track got wrong, the no-hit reading is only found from one side carried across.
         for forward, bounded in ((True, False), (False, False), (True, True), (False, True)):
-            carried = _carried_across(ctx, problem.t, plan.states, kinds, (a, b), hit, forward, bounded)
+            carried = _carried_across(
+                ctx, problem.t, plan.states, kinds, (a, b), hit, (forward, bounded), explained
+            )
             other = solve_segment(local, carried, trial_kinds, with_covariance=False)
-            if other.chi2 < without.chi2:
+            if _truncated_cost(local, other) < _truncated_cost(local, without):
                 without = other
-        if without.chi2 <= with_hit.chi2 + penalty:
+        # Truncated costs: a clutter blob the hit's flight passes through costs the other its gate,
+        # not the unbounded robust cost.
+        if _truncated_cost(local, without) <= _truncated_cost(local, with_hit) + penalty:
             kinds[hit] = 0
             plan.splice(a, without)
     return plan
@@ -1307,21 +1314,26 @@ def _carried_across(
     kinds: np.ndarray,
     window: tuple[int, int],
     hit: int,
-    forward: bool,
-    bounded: bool,
+    sides: tuple[bool, bool],
+    explained: np.ndarray,
 ) -> np.ndarray:
     """The window's states (``window`` = states a..b) with the side before the hit interval
-    carried forwards through it (``forward``), or the side after it carried backwards, by the
-    motion and bounce model; ``bounded`` stops at the window's other hits, else the flight runs
+    carried forwards through it, or the side after it carried backwards (``sides`` = (forward,
+    bounded)), by the motion and bounce model, from the nearest state on that side whose
+    detection the track explains (a hit in a gap of the ball's detections, clutter or nothing,
+    may sit anywhere in it); ``bounded`` stops at the window's other hits, else the flight runs
     to the window's edge (those hits may be standing in for bounces too)."""
+    forward, bounded = sides
     a, b = window
     carried = states[a : b + 1].copy()
     others = np.flatnonzero(kinds[a:b] == HIT) + a
     others = others[(others != hit) & bounded]
     if forward:
-        first, last, anchor = hit, int(min(others[others > hit], default=b)), 0
+        start = int(max(explained[(explained <= hit) & (explained >= a)], default=hit))
+        first, last, anchor = start, int(min(others[others > hit], default=b)), 0
     else:
-        first, last, anchor = int(max(others[others < hit] + 1, default=a)), hit + 1, -1
+        end = int(min(explained[(explained > hit) & (explained <= b)], default=hit + 1))
+        first, last, anchor = int(max(others[others < hit] + 1, default=a)), end, -1
     span = slice(first, last + 1)
     carried[first - a : last + 1 - a] = _propagated(ctx, states[span], t[span], anchor)
     return carried
