@@ -263,6 +263,17 @@ def test_an_outlying_detection_loses_its_box_range_bound_with_its_pixel() -> Non
     assert not [b for b in track.bounces if b.plane == "hit"]
 
 
+def test_a_flight_out_of_view_close_to_the_camera_is_not_pushed_in_front_of_it() -> None:
+    """Scenario 4, seed 9: the ball leaves the view for 28 frames near the camera, bouncing off
+    the back and side walls there.  Bounding every state in front of the camera (not only the
+    detected ones) ruled that flight out and kept a hit to explain the gap: 34 cm ADE."""
+    from fmograph.metrics import ade
+
+    shot, detections, _ = simulated_case("4", 9)
+    track = smooth_batch(detections, shot.scene)
+    assert ade(track, shot_truth(shot)) < 0.1
+
+
 def test_lagged_states_put_the_online_solution_on_the_segment_frames() -> None:
     """The online start: online rows replace the filter's states at their frames (forecast rows
     never), the filter's states stay elsewhere, and too little overlap gives no start."""

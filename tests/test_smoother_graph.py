@@ -313,3 +313,27 @@ def test_the_variance_factor_makes_covariances_honest_when_all_noise_is_off(nois
     assert abs(np.mean(factors) / noise_scale**2 - 1.0) < 0.25
     assert 2.0 < np.mean(scaled) < 4.2
     assert abs(np.mean(unscaled) / (3.0 * noise_scale**2) - 1.0) < 0.4
+
+
+def test_only_a_detected_state_is_bounded_in_front_of_the_camera() -> None:
+    """A ball out of view may pass beside or behind a camera standing inside the court: the
+    camera-plane bound holds where a detection says the ball is in view, nowhere else."""
+    from fmograph.smoother.graph import MIN_RANGE, VOLUME_SIGMA, _volume_bounds
+
+    model = BallisticModel(GRAVITY, 0.0)
+    t = np.arange(6) / 60.0
+    states = np.zeros((6, 6))
+    states[:, 2] = [3.0, 2.0, -0.5, -0.5, 1.0, 2.0]  # z_cam: the middle two behind the camera
+    problem = _problem(
+        np.column_stack([np.zeros((6, 2)), np.full(6, 3.0), np.zeros((6, 3))]), t, model, NO_SURFACES,
+        np.random.default_rng(0),
+    )
+    unseen_middle = replace(
+        problem, meas_state=np.array([0, 1, 4, 5]), meas_uvd=problem.meas_uvd[[0, 1, 4, 5]],
+        meas_sigma=problem.meas_sigma[[0, 1, 4, 5]], meas_has_depth=problem.meas_has_depth[[0, 1, 4, 5]],
+    )
+    keys, _, _ = _volume_bounds(unseen_middle, states)
+    assert keys.size == 0
+    keys, _, b = _volume_bounds(replace(unseen_middle, meas_state=np.array([0, 1, 2, 5])), states)
+    assert keys.tolist() == [2]
+    assert b[0, 0] == pytest.approx((0.5 + MIN_RANGE) / VOLUME_SIGMA)

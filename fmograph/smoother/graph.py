@@ -291,12 +291,16 @@ def _volume_bounds(
     """
     normals = [plane.normal for plane in problem.surfaces.planes]
     offsets = [plane.offset for plane in problem.surfaces.planes]
-    # The camera's optical axis as a plane: z_cam ≥ MIN_RANGE.
+    # The camera's optical axis as a plane: z_cam ≥ MIN_RANGE, for a state with a detection (a
+    # ball out of view may pass beside or behind a camera standing inside the court).
     axis = problem.rig.rotation[:, 2]
     normals.append(axis)
     offsets.append(float(axis @ problem.rig.translation) + MIN_RANGE)
     normals_arr = np.array(normals)
     distance = states[:, :3] @ normals_arr.T - np.array(offsets)  # (K, planes)
+    unseen = np.ones(states.shape[0], dtype=bool)
+    unseen[problem.meas_state] = False
+    distance[unseen, -1] = 0.0
     state_index, plane_index = np.nonzero(distance < 0.0)
     A = np.zeros((state_index.size, 1, 6))
     A[:, 0, :3] = normals_arr[plane_index] / VOLUME_SIGMA
