@@ -8,6 +8,7 @@ Depends only on numpy, gtsam and the standard library.
 
 from factors.bounce import (
     ContactPlane,
+    contact_gap,
     contact_time,
     propagate_bounce,
     propagate_bounce_with_jacobians,
@@ -22,10 +23,11 @@ from factors.measurement import (
 )
 from factors.motion import BallisticModel
 from factors.numerical import central_difference
-from factors.residuals import bounce_residual, hit_residual, motion_residual
+from factors.residuals import bounce_residual, contact_gap_residual, hit_residual, motion_residual
 
 _ADAPTERS = (
     "bounce_factor",
+    "contact_gap_factor",
     "hit_factor",
     "measurement_noise",
     "motion_factor",
@@ -50,6 +52,8 @@ __all__ = [
     "PinholeRig",
     "bounce_residual",
     "central_difference",
+    "contact_gap",
+    "contact_gap_residual",
     "contact_time",
     "depth_sigma",
     "hit_residual",

@@ -249,6 +249,39 @@ def propagate_bounce_with_jacobians(
     return _bounce(model, x, dt, plane, restitution, friction, with_jacobians=True)
 
 
+def contact_gap(
+    model: BallisticModel, x: np.ndarray, dt: float | np.ndarray, plane: ContactPlane
+) -> tuple[np.ndarray, np.ndarray]:
+    """(gap (N,), d gap/d x (N, 6)): the ball's signed distance from the plane at the contact
+    time :func:`propagate_bounce` uses — zero where the interval holds a real contact; where it
+    holds none, the distance at the end τ is clipped to (the start state, or the end of the
+    unbounced path while the contact still lies ahead).
+
+    A bounce factor alone reflects the velocity even where its interval holds no contact (so an
+    optimiser can move a bounce onto one); a residual on this gap makes a converged bounce touch
+    its plane.  It is continuous where a contact enters or leaves the interval (the gap is zero
+    there) and has a gradient only where there is no contact.  (6,) in gives scalars out.
+    """
+    states, single = as_batch(x, STATE_DIM, "x")
+    times = _positive_intervals(dt, states.shape[0])
+    gap = np.zeros(states.shape[0])
+    jacobian = np.zeros((states.shape[0], STATE_DIM))
+    for count, group in groups_by_substeps(times, model.max_step):
+        rows = np.arange(states.shape[0])[group]
+        *_, found, contact_ahead = _bracket_contact(model, states[rows], times[rows] / count, count, plane)
+        ahead = rows[contact_ahead]
+        behind = rows[~found & ~contact_ahead]
+        gap[behind] = plane.signed_distance(states[behind, :3])
+        jacobian[behind, :3] = plane.normal
+        if ahead.size:
+            end, d_end, _ = model.propagate_with_jacobians(states[ahead], times[ahead])
+            gap[ahead] = plane.signed_distance(end[:, :3])
+            jacobian[ahead] = np.einsum("i,nij->nj", plane.normal, d_end[:, :3, :])
+    if single:
+        return gap[0], jacobian[0]
+    return gap, jacobian
+
+
 def _few_bounces(
     model: BallisticModel,
     few: list[tuple[list[float], float, int]],
@@ -362,10 +395,11 @@ def _split_grid(
     return steps, weights
 
 
-def _locate_contact(
+def _bracket_contact(
     model: BallisticModel, states: np.ndarray, substep: np.ndarray, count: int, plane: ContactPlane
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(substep index m, offset s in it, whether a real contact exists) with τ = m·h + s."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(RK4 nodes (count+1, N, 6), their signed distances, which substeps cross the plane, whether
+    any does, whether none does while the contact still lies ahead at the end)."""
     rows = states.shape[0]
     ones = np.ones((1, rows))
     nodes = [states]
@@ -375,9 +409,17 @@ def _locate_contact(
     distance = plane.signed_distance(grid[:, :, :3])  # (count+1, N), in the order of _single
     crossing = (distance[:-1] >= 0.0) & (distance[1:] < 0.0)
     found = crossing.any(axis=0)
-    first = np.argmax(crossing, axis=0)
     approaching_at_end = _dot(grid[-1, :, 3:], plane.normal) < 0.0
     contact_ahead = ~found & (distance[0] >= 0.0) & approaching_at_end
+    return grid, distance, crossing, found, contact_ahead
+
+
+def _locate_contact(
+    model: BallisticModel, states: np.ndarray, substep: np.ndarray, count: int, plane: ContactPlane
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(substep index m, offset s in it, whether a real contact exists) with τ = m·h + s."""
+    grid, distance, crossing, found, contact_ahead = _bracket_contact(model, states, substep, count, plane)
+    first = np.argmax(crossing, axis=0)
     slot = np.where(found, first, np.where(contact_ahead, count - 1, 0)).astype(np.int64)
     offset_in_step = np.where(contact_ahead, substep, 0.0)
     hit = np.flatnonzero(found)

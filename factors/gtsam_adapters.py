@@ -18,7 +18,7 @@ import numpy as np
 from factors.bounce import ContactPlane, propagate_bounce, propagate_bounce_with_jacobians
 from factors.measurement import PinholeRig, pixel_depth_residual, pixel_residual
 from factors.motion import STATE_DIM, BallisticModel
-from factors.residuals import hit_residual
+from factors.residuals import contact_gap_residual, hit_residual
 
 # Usual 95 %-efficiency tuning constants of the M-estimators (in units of σ).
 DEFAULT_ROBUST_K = {"huber": 1.345, "cauchy": 2.3849}
@@ -123,6 +123,14 @@ def bounce_factor(
     keys = [key_i, key_j, key_surface] if key_drag is None else [key_i, key_j, key_surface, key_drag]
     drag_models = None if key_drag is None else _DragModels(model)
     return _custom(noise, keys, partial(_bounce_error, model, float(dt), plane, drag_models), memoise)
+
+
+def contact_gap_factor(
+    key_i: int, model: BallisticModel, dt: float, plane: ContactPlane, sigma: float
+) -> gtsam.CustomFactor:
+    """With a bounce factor from state i: its interval's path must meet ``plane`` (σ in metres)."""
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
+    return gtsam.CustomFactor(noise, [key_i], partial(_contact_gap_error, model, float(dt), plane))
 
 
 def hit_factor(key_i: int, key_j: int, dt: float, sigma: float) -> gtsam.CustomFactor:
@@ -263,6 +271,20 @@ def _bounce_error(
     if drag_models is not None:
         jacobians[3] = -d_drag[:, None]
     return x_j - predicted
+
+
+def _contact_gap_error(
+    model: BallisticModel,
+    dt: float,
+    plane: ContactPlane,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    jacobians: JacobianList,
+) -> np.ndarray:
+    residual, d_i = contact_gap_residual(model, values.atVector(this.keys()[0]), dt, plane)
+    if jacobians is not None:
+        jacobians[0] = d_i
+    return residual
 
 
 def _hit_error(

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from factors._batch import as_batch, per_row
-from factors.bounce import ContactPlane, propagate_bounce_with_jacobians
+from factors.bounce import ContactPlane, contact_gap, propagate_bounce_with_jacobians
 from factors.motion import STATE_DIM, BallisticModel
 
 
@@ -41,6 +41,15 @@ def bounce_residual(
     )
     outputs = (end - predicted, -d_start, _identities(start.shape[0]), -d_e, -d_mu, -d_drag)
     return _squeeze(outputs, single)
+
+
+def contact_gap_residual(
+    model: BallisticModel, x_i: np.ndarray, dt: float | np.ndarray, plane: ContactPlane
+) -> tuple[np.ndarray, np.ndarray]:
+    """r = the bounce interval's contact gap (:func:`factors.bounce.contact_gap`), (N, 1), with
+    J_i (N, 1, 6): zero where the interval's path meets the plane.  Noise: a σ in metres."""
+    gap, d_gap = contact_gap(model, x_i, dt, plane)
+    return np.asarray(gap, dtype=np.float64)[..., None], np.asarray(d_gap, dtype=np.float64)[..., None, :]
 
 
 def hit_residual(

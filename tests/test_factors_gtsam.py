@@ -11,6 +11,7 @@ from factors import (
     ContactPlane,
     PinholeRig,
     bounce_residual,
+    contact_gap_residual,
     contact_time,
     hit_residual,
     motion_residual,
@@ -21,6 +22,7 @@ from factors import (
 )
 from factors.gtsam_adapters import (
     bounce_factor,
+    contact_gap_factor,
     hit_factor,
     motion_factor,
     pixel_depth_factor,
@@ -175,6 +177,15 @@ def test_linearised_adapters_equal_the_numpy_jacobians() -> None:
     r, d_i, d_j = hit_residual(falling, after, DT)
     factor = hit_factor(state_key(0), state_key(1), DT, 0.02)
     assert_linearisation_matches(factor, values, r, np.hstack([d_i, d_j]))
+
+    short = falling.copy()
+    short[1] -= 0.5  # half a metre above the floor: falling, the interval's path does not reach it
+    values.update(state_key(0), short)
+    r, d_i = contact_gap_residual(MODEL, short, DT, FLOOR)
+    assert abs(r[0]) > 0.1
+    factor = contact_gap_factor(state_key(0), MODEL, DT, FLOOR, 0.01)
+    assert_linearisation_matches(factor, values, r, d_i)
+    values.update(state_key(0), falling)
 
     measured = np.array([700.0, 500.0, 3.0])
     r, jacobian = pixel_depth_residual(RIG, falling, measured)

@@ -12,6 +12,8 @@ from factors import (
     ContactPlane,
     bounce_residual,
     central_difference,
+    contact_gap_residual,
+    contact_time,
     hit_residual,
     motion_residual,
     propagate_bounce,
@@ -77,6 +79,36 @@ def test_hit_residual_is_exact_for_constant_acceleration_and_its_jacobians() -> 
     np.testing.assert_allclose(d_j, numeric_j, atol=1e-8)
     single = hit_residual(x_i[0], x_j[0], 0.05)
     assert single[0].shape == (3,) and single[1].shape == (3, 6)
+
+
+def test_contact_gap_is_zero_at_a_contact_and_the_clipped_distance_elsewhere() -> None:
+    """The gap of a bounce interval: 0 where its path meets the floor; the distance at the end of
+    the unbounced path while the floor still lies ahead; the start's distance when the ball
+    moves away or starts beyond it.  Its Jacobian matches a numerical derivative off contact."""
+    model = BallisticModel(GRAVITY, drag=0.0195)
+    dt = 1 / 60
+    states = np.array([
+        [0.0, 0.0, 0.10, 1.0, 0.0, -8.0],  # meets the floor within dt
+        [0.0, 0.0, 0.60, 1.0, 0.0, -8.0],  # falling, still above the floor at the end
+        [0.0, 0.0, 0.60, 1.0, 0.0, 8.0],   # rising away from it
+        [0.0, 0.0, -0.05, 1.0, 0.0, -2.0],  # already beyond the plane
+    ])
+    residual, d_i = contact_gap_residual(model, states, np.full(4, dt), FLOOR)
+    assert residual.shape == (4, 1) and d_i.shape == (4, 1, 6)
+    assert np.isfinite(contact_time(model, states[0], dt, FLOOR))
+    assert residual[0, 0] == 0.0 and not np.any(d_i[0])
+    end = model.propagate(states[1], dt)
+    assert residual[1, 0] == pytest.approx(end[2] - FLOOR.offset)
+    assert residual[2, 0] == pytest.approx(0.60 - FLOOR.offset)
+    assert residual[3, 0] == pytest.approx(-0.05 - FLOOR.offset)
+    off_contact = states[1:]
+    numerical = central_difference(
+        lambda x: contact_gap_residual(model, x, np.full(3, dt), FLOOR)[0], off_contact
+    )
+    np.testing.assert_allclose(d_i[1:], numerical, rtol=1e-6, atol=1e-8)
+    single, d_single = contact_gap_residual(model, states[1], dt, FLOOR)
+    assert single.shape == (1,) and d_single.shape == (1, 6)
+    np.testing.assert_allclose(single, residual[1])
 
 
 def test_mismatched_pairs_raise() -> None:

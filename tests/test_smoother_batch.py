@@ -274,6 +274,25 @@ def test_a_flight_out_of_view_close_to_the_camera_is_not_pushed_in_front_of_it()
     assert ade(track, shot_truth(shot)) < 0.1
 
 
+@pytest.mark.parametrize(("seed", "max_ade"), [(4, 0.2), (6, 0.1)])
+def test_every_bounce_touches_its_plane(seed: int, max_ade: float) -> None:
+    """Scenario 3: the far front wall, where depth is weakest.  A bounce factor reflects the
+    velocity even where its interval's path misses the plane; without the contact-gap residual
+    the front-wall bounce converged 0.5-0.8 m short of the wall (seed 6: 19 cm ADE)."""
+    from fmograph.metrics import ade
+
+    shot, detections, _ = simulated_case("3", seed)
+    track = smooth_batch(detections, shot.scene)
+    names = {plane.name for plane in shot.scene.planes}
+    bounces = [b for b in track.bounces if b.plane in names]
+    assert any(b.plane == "front" for b in bounces)
+    for bounce in bounces:
+        plane = shot.scene.plane(bounce.plane)
+        gap = float(bounce.position @ plane.normal - plane.offset) - shot.scene.ball.radius
+        assert abs(gap) < 0.02, (bounce.plane, gap)
+    assert ade(track, shot_truth(shot)) < max_ade
+
+
 def test_lagged_states_put_the_online_solution_on_the_segment_frames() -> None:
     """The online start: online rows replace the filter's states at their frames (forecast rows
     never), the filter's states stay elsewhere, and too little overlap gives no start."""

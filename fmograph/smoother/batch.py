@@ -1282,11 +1282,14 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Contex
         without = solve_segment(local, states, trial_kinds, initial_planes=planes, with_covariance=False)
         # The states around a hit were shaped by it: where it stands in for a bounce (or a range)
         # the track got wrong, the no-hit reading is only found from one side carried across.
+        # A flight carried across starts further from its optimum than the hit's own states: it
+        # gets the full iteration count.
+        converged = _window(problem, a, b)
         for forward, bounded in ((True, False), (False, False), (True, True), (False, True)):
             carried = _carried_across(
                 ctx, problem.t, plan.states, kinds, (a, b), hit, (forward, bounded), explained
             )
-            other = solve_segment(local, carried, trial_kinds, with_covariance=False)
+            other = solve_segment(converged, carried, trial_kinds, with_covariance=False)
             if _truncated_cost(local, other) < _truncated_cost(local, without):
                 without = other
         # Truncated costs: a clutter blob the hit's flight passes through costs the other its gate,
@@ -1382,9 +1385,14 @@ def _bounce_events(ctx: _Context, sol: SegmentSolution, t: np.ndarray, track_id:
         dt = float(t[interval + 1] - t[interval])
         if sol.kinds[interval] == BOUNCE:
             plane = int(sol.planes[interval])
-            tau = float(contact_time(model, before[None], np.array([dt]), ctx.surfaces.planes[plane])[0])
-            tau = tau if np.isfinite(tau) else 0.5 * dt
-            contact = model.propagate(before[None], np.array([tau]))[0]
+            surface = ctx.surfaces.planes[plane]
+            tau = float(contact_time(model, before[None], np.array([dt]), surface)[0])
+            if not np.isfinite(tau):
+                # The path misses the plane by its (small, penalised) contact gap: the bounce map
+                # reflects at whichever end of the interval lies nearer the plane.
+                ends = model.propagate(np.stack([before, before]), np.array([1e-9, dt]))
+                tau = (0.0, dt)[int(np.argmin(np.abs(surface.signed_distance(ends[:, :3]))))]
+            contact = model.propagate(before[None], np.array([max(tau, 1e-9)]))[0]
             events.append(
                 BounceEvent(
                     t=float(t[interval] + tau),

@@ -22,7 +22,7 @@ import numpy as np
 from factors.bounce import contact_time
 from factors.measurement import PinholeRig, pixel_depth_residual
 from factors.motion import BallisticModel
-from factors.residuals import bounce_residual, hit_residual, motion_residual
+from factors.residuals import bounce_residual, contact_gap_residual, hit_residual, motion_residual
 from fmograph.smoother import banded
 from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise
 from fmograph.smoother.options import SmootherOptions
@@ -247,6 +247,16 @@ def linearise(
     interval_chi2 = np.einsum("ni,ni->n", pair_b, pair_b)
     bound_keys, bound_A, bound_b = _volume_bounds(problem, states, box_weight)
     cost = measurement_cost + float(np.sum(interval_chi2)) + float(np.sum(bound_b**2))
+    # A bounce must touch its plane: its gap is a one-row residual on the interval's first state,
+    # solved with the bounds and reported in the interval's χ² (how hits and starts are judged).
+    gap_keys, gap_A, gap_b = _contact_gaps(problem, model, states, dt, kinds, planes)
+    if gap_keys.size:
+        cost += float(np.sum(gap_b**2))
+        interval_chi2 = interval_chi2.copy()
+        np.add.at(interval_chi2, gap_keys, gap_b[:, 0] ** 2)
+        bound_keys = np.concatenate([bound_keys, gap_keys])
+        bound_A = np.concatenate([bound_A, gap_A])
+        bound_b = np.concatenate([bound_b, gap_b])
     cost += _prior_cost(problem, states, surface, drag, planes, kinds)
     return _Linearised(
         unary_keys=m_idx,
@@ -267,6 +277,34 @@ def linearise(
         bound_A=bound_A,
         bound_b=bound_b,
     )
+
+
+CONTACT_SIGMA = 0.02
+"""σ (m) of a bounce interval's contact gap (``factors.bounce.contact_gap``)."""
+
+
+def _contact_gaps(
+    problem: SegmentProblem,
+    model: BallisticModel,
+    states: np.ndarray,
+    dt: np.ndarray,
+    kinds: np.ndarray,
+    planes: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(state index, A (n,1,6), b (n,1)) of the whitened contact-gap rows of the bounce intervals
+    whose path misses their plane (a bounce factor reflects the velocity there all the same)."""
+    keys, rows_A, rows_b = [], [], []
+    bounce_planes = planes[kinds == BOUNCE]
+    for plane in np.unique(bounce_planes) if bounce_planes.size else ():
+        sel = np.flatnonzero((kinds == BOUNCE) & (planes == plane))
+        gap, d_gap = contact_gap_residual(model, states[sel], dt[sel], problem.surfaces.planes[plane])
+        off = np.flatnonzero(gap[:, 0] != 0.0)
+        keys.append(sel[off])
+        rows_A.append(d_gap[off] / CONTACT_SIGMA)
+        rows_b.append(-gap[off] / CONTACT_SIGMA)
+    if not keys:
+        return np.zeros(0, dtype=int), np.zeros((0, 1, 6)), np.zeros((0, 1))
+    return np.concatenate(keys), np.concatenate(rows_A), np.concatenate(rows_b)
 
 
 MIN_BOUNCE_SPEED = 0.5
