@@ -250,6 +250,17 @@ def test_a_stretch_that_contradicts_its_depths_is_relaunched_from_them() -> None
     assert ade(track, shot_truth(shot)) < 0.25
 
 
+def test_a_head_relaunched_from_its_depths_stops_at_the_next_hit() -> None:
+    """Rally 3: the track's head is 2-4 m too far for its first 12 frames against the depths there,
+    and a hit follows at frame 45.  The flight fitted to the head's own depth points must run to
+    that hit, not through it (carried past it, its start lost to the other starts: 17.8 cm ADE)."""
+    from fmograph.metrics import ade
+
+    shot, detections, _ = simulated_case("rally", 3)
+    track = smooth_batch(detections, shot.scene)
+    assert ade(track, shot_truth(shot)) < 0.1
+
+
 def test_an_outlying_detection_loses_its_box_range_bound_with_its_pixel() -> None:
     """Scenario 4, seed 0: the ball flies out of view near the camera for 20 frames while a
     small clutter blob is associated in the robust pass.  Its small box bounds the range metres

@@ -665,7 +665,7 @@ def _launch_starts(
     far side of a hit in the window: its position is the track's, its velocity the stretch's)
     carried forwards with the velocity of the depth points after it; the first after the stretch
     (or the near side of a hit) carried backwards likewise; and the state the stretch's own depth
-    points fit best, carried both ways."""
+    points fit best, carried both ways to the window's edges or the nearest hits."""
     a, b = window
     before, after = agreeing
     point_state, points = depth_points
@@ -688,7 +688,9 @@ def _launch_starts(
             continue
         # One-sided flights run through the stretch only: beyond it the track agrees with its
         # depths, and a long flight drifts off it.
-        spans = {1: (anchor, max(anchor, stretch[1])), -1: (min(anchor, stretch[0]), anchor), 0: (a, b)}
+        # A fitted state's flight runs both ways to the window's edges or its hits, whichever first.
+        around = (int(max(hits[hits < anchor] + 1, default=a)), int(min(hits[hits >= anchor], default=b)))
+        spans = {1: (anchor, max(anchor, stretch[1])), -1: (min(anchor, stretch[0]), anchor), 0: around}
         lo, hi = spans[direction]
         start = states[a : b + 1].copy()
         flight = np.repeat(launched[None], hi - lo + 1, axis=0)
