@@ -672,26 +672,27 @@ def _launch_starts(
     gravity = np.asarray(ctx.scene.gravity)
     states = solution.states
     hits = np.flatnonzero(solution.kinds[a:b] == HIT) + a
-    launches: list[tuple[int, np.ndarray | None, int]] = []
-    for direction, anchors in ((1, (*before[-1:], *hits)), (-1, (*after[:1], *(hits + 1)))):
-        for anchor in map(int, anchors):
-            launched = launch_velocity(gravity, t, states[anchor, :3], anchor, point_state, points, direction)
-            launches.append((anchor, launched, direction))
+    # (anchor, launch state or None, the states its flight replaces).  One-sided flights run
+    # through the stretch only: beyond it the track agrees with its depths, and a long flight
+    # drifts off it.
+    launches: list[tuple[int, np.ndarray | None, tuple[int, int]]] = []
+    for anchor in map(int, (*before[-1:], *hits)):
+        launched = launch_velocity(gravity, t, states[anchor, :3], anchor, point_state, points, 1)
+        launches.append((anchor, launched, (anchor, max(anchor, stretch[1]))))
+    for anchor in map(int, (*after[:1], *(hits + 1))):
+        launched = launch_velocity(gravity, t, states[anchor, :3], anchor, point_state, points, -1)
+        launches.append((anchor, launched, (min(anchor, stretch[0]), anchor)))
     inside = point_state[(point_state >= a) & (point_state <= b)]
     if inside.size:
         support = np.array([np.sum(np.abs(inside - k) <= LAUNCH_STATES // 2) for k in inside])
         anchor = int(inside[int(np.argmax(support))])
-        launches.append((anchor, fitted_state(gravity, t, anchor, point_state, points), 0))
+        # A fitted state's flight runs both ways, to the window's edges or its hits, whichever first.
+        around = (int(max(hits[hits < anchor] + 1, default=a)), int(min(hits[hits >= anchor], default=b)))
+        launches.append((anchor, fitted_state(gravity, t, anchor, point_state, points), around))
     starts = []
-    for anchor, launched, direction in launches:
+    for anchor, launched, (lo, hi) in launches:
         if launched is None:
             continue
-        # One-sided flights run through the stretch only: beyond it the track agrees with its
-        # depths, and a long flight drifts off it.
-        # A fitted state's flight runs both ways to the window's edges or its hits, whichever first.
-        around = (int(max(hits[hits < anchor] + 1, default=a)), int(min(hits[hits >= anchor], default=b)))
-        spans = {1: (anchor, max(anchor, stretch[1])), -1: (min(anchor, stretch[0]), anchor), 0: around}
-        lo, hi = spans[direction]
         start = states[a : b + 1].copy()
         flight = np.repeat(launched[None], hi - lo + 1, axis=0)
         start[lo - a : hi + 1 - a] = _propagated(ctx, flight, t[lo : hi + 1], anchor - lo)
@@ -1282,6 +1283,9 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Contex
         trial_kinds = kinds[a:b].copy()
         trial_kinds[hit - a] = 0
         without = solve_segment(local, states, trial_kinds, initial_planes=planes, with_covariance=False)
+        # Truncated costs: a clutter blob the hit's flight passes through costs the other reading
+        # its gate, not the unbounded robust cost.
+        without_cost = _truncated_cost(local, without)
         # The states around a hit were shaped by it: where it stands in for a bounce (or a range)
         # the track got wrong, the no-hit reading is only found from one side carried across.
         # A flight carried across starts further from its optimum than the hit's own states: it
@@ -1292,11 +1296,10 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Contex
                 ctx, problem.t, plan.states, kinds, (a, b), hit, (forward, bounded), explained
             )
             other = solve_segment(converged, carried, trial_kinds, with_covariance=False)
-            if _truncated_cost(local, other) < _truncated_cost(local, without):
-                without = other
-        # Truncated costs: a clutter blob the hit's flight passes through costs the other its gate,
-        # not the unbounded robust cost.
-        if _truncated_cost(local, without) <= _truncated_cost(local, with_hit) + penalty:
+            other_cost = _truncated_cost(local, other)
+            if other_cost < without_cost:
+                without, without_cost = other, other_cost
+        if without_cost <= _truncated_cost(local, with_hit) + penalty:
             kinds[hit] = 0
             plan.splice(a, without)
     return plan
@@ -1392,9 +1395,10 @@ def _bounce_events(ctx: _Context, sol: SegmentSolution, t: np.ndarray, track_id:
             if not np.isfinite(tau):
                 # The path misses the plane by its (small, penalised) contact gap: the bounce map
                 # reflects at whichever end of the interval lies nearer the plane.
-                ends = model.propagate(np.stack([before, before]), np.array([1e-9, dt]))
-                tau = (0.0, dt)[int(np.argmin(np.abs(surface.signed_distance(ends[:, :3]))))]
-            contact = model.propagate(before[None], np.array([max(tau, 1e-9)]))[0]
+                end = model.propagate(before, dt)
+                nearer_end = abs(surface.signed_distance(end[:3])) < abs(surface.signed_distance(before[:3]))
+                tau = dt if nearer_end else 0.0
+            contact = model.propagate(before[None], np.array([tau]))[0]
             events.append(
                 BounceEvent(
                     t=float(t[interval] + tau),
