@@ -99,11 +99,26 @@ def background_depth(scene: Scene, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         ],
         axis=-1,
     )
-    rays = rays_cam @ scene.rotation.T  # z-depth 1 along each ray, in the world frame
-    depth = np.full(np.shape(u), np.inf)
-    for plane in scene.planes:
-        approach = rays @ plane.normal
-        gap = plane.offset - float(plane.normal @ scene.translation)
+    normals = np.array([plane.normal for plane in scene.planes]).reshape(-1, 3)
+    offsets = np.array([plane.offset for plane in scene.planes], dtype=float)
+    return first_plane_depth(rays_cam, scene.rotation, scene.translation, normals, offsets)
+
+
+def first_plane_depth(
+    rays_cam: np.ndarray,
+    rotation: np.ndarray,
+    translation: np.ndarray,
+    normals: np.ndarray,
+    offsets: np.ndarray,
+) -> np.ndarray:
+    """z-depth at which each camera ray (…, 3), scaled to z-depth 1, first meets one of the planes
+    ``normals·p = offsets`` from their inside (the camera at ``translation`` with orientation
+    ``rotation``); NaN where it meets none."""
+    rays = rays_cam @ rotation.T  # z-depth 1 along each ray, in the world frame
+    depth = np.full(rays.shape[:-1], np.inf)
+    for normal, offset in zip(normals, offsets, strict=True):
+        approach = rays @ normal
+        gap = offset - float(normal @ translation)
         with np.errstate(divide="ignore", invalid="ignore"):
             reach = gap / approach
         hit = (approach < 0) & (reach > 0)

@@ -16,6 +16,7 @@ import numpy as np
 from factors.bounce import ContactPlane, contact_time, propagate_bounce_with_jacobians
 from factors.measurement import PinholeRig
 from factors.motion import BallisticModel
+from fmograph.camera import first_plane_depth
 from fmograph.smoother.gating import candidate_innovations, kalman_step
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import Measurements
@@ -187,16 +188,9 @@ def _ray(rig: PinholeRig, uv: np.ndarray) -> np.ndarray:
 
 def _depth_behind(rig: PinholeRig, surfaces: Surfaces, ray_cam: np.ndarray) -> float:
     """z-depth of the first plane along a camera ray (15 m where it meets none)."""
-    ray_world = rig.rotation @ ray_cam
-    if surfaces.planes:
-        approach = surfaces.normals @ ray_world
-        gap = surfaces.offsets - surfaces.normals @ rig.translation
-        with np.errstate(divide="ignore", invalid="ignore"):
-            reach = gap / approach
-        reach = reach[(approach < 0) & (reach > 0)]
-        if reach.size:
-            return float(np.min(reach))
-    return 15.0
+    normals, offsets = surfaces.normals, surfaces.offsets
+    depth = float(first_plane_depth(ray_cam, rig.rotation, rig.translation, normals, offsets))
+    return depth if isfinite(depth) else 15.0
 
 
 def clear_of_background(rig: PinholeRig, surfaces: Surfaces, meas: Measurements, index: int) -> bool:
