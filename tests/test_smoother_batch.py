@@ -81,10 +81,11 @@ def test_outlier_heavy_case_keeps_the_ball() -> None:
 def test_pixels_only_track_follows_the_image() -> None:
     """No depth at all: the track still follows the ball in the image, every frame.
 
-    The 3D range of a pixel-only track is NOT solved in general (looking down the court the
-    range along the rays is weakly observed; see the README's limits): this asserts the 2D
-    part, which an analyst overlaying the track on video relies on — typically within 3 px,
-    and never lost (a wrong start can still cost a few frames at one end).
+    The 3D range of a pixel-only track is NOT solved in every case (looking down the court the
+    range along the rays is weakly observed; a plane contact pins it where the contact search
+    finds one, see the test below and the README's limits): this asserts the 2D part, which an
+    analyst overlaying the track on video relies on — typically within 3 px, and never lost (a
+    wrong start can still cost a few frames at one end).
     """
     from fmograph.metrics import ade_pixels
 
@@ -97,6 +98,19 @@ def test_pixels_only_track_follows_the_image() -> None:
     assert np.median(errors) < 3.0
     assert max(errors) < 10.0
     assert np.sum(track.verdicts.accepted & labels.is_true) >= 0.85 * np.sum(labels.is_true)
+
+
+@pytest.mark.parametrize(("scenario", "seed"), [("1", 3), ("3", 2), ("4", 3)])
+def test_a_pixel_only_track_takes_its_range_from_a_plane_contact(scenario: str, seed: int) -> None:
+    """No depth at all: every whole-track start flies the ball metres from the truth (a slow flight
+    close to the camera, or short of the wall) and explains the pixels with process noise — 450,
+    461 and 112 cm ADE before the contact search.  A flight anchored where a pixel's ray meets a
+    plane, with the bounce law across it, must put the track in range."""
+    from fmograph.metrics import ade
+
+    shot, detections, _ = simulated_case(scenario, seed, NoiseParams(depth_missing=1.0))
+    track = smooth_batch(detections, shot.scene)
+    assert ade(track, shot_truth(shot)) < 0.15
 
 
 def test_racquet_hits_are_found(rally_shot) -> None:

@@ -11,6 +11,7 @@ from factors.bounce import ContactPlane, contact_time
 from factors.measurement import pixel_depth_residual
 from fmograph.camera import centre_depth_from_surface, unproject
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Scene, Track
+from fmograph.smoother.contacts import ContactHypothesis, contact_hypotheses
 from fmograph.smoother.filter import (
     NO_PLANE,
     TAKEOVER_CONFIDENCE_RATIO,
@@ -426,6 +427,7 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
             robust = _with_hits(robust_problem, robust, plan)
     robust = _pruned(ctx, robust_problem, robust)
     repaired = _repair_depth_runs(ctx, robust_problem, segment, robust, association)
+    repaired = _repair_by_contacts(ctx, robust_problem, segment, repaired, association)
     if repaired is not robust:
         robust = _pruned(ctx, robust_problem, repaired)
     kinds = np.where(robust.kinds == HIT, HIT, 0)
@@ -464,9 +466,7 @@ def _regressed(
     """
     (old, old_association, old_depth), (new, new_association, new_depth) = before, after
     union = np.where(new_association >= 0, new_association, old_association)
-    union_depth = np.where(new_association >= 0, new_depth, old_depth) | (
-        (new_association < 0) & old_depth
-    )
+    union_depth = np.where(new_association >= 0, new_depth, old_depth) | ((new_association < 0) & old_depth)
     problem = _problem(ctx, segment, union, union_depth.astype(bool))
     return _scored(problem, new)[0] > _scored(problem, old)[0]
 
@@ -621,7 +621,10 @@ def _repair_depth_runs(
             continue
         kinds = np.where(solution.kinds[a:b] == HIT, HIT, 0)
         current = solve_segment(
-            local, solution.states[a : b + 1], kinds, initial_planes=solution.planes[a:b],
+            local,
+            solution.states[a : b + 1],
+            kinds,
+            initial_planes=solution.planes[a:b],
             with_covariance=False,
         )
         best, best_cost = None, _truncated_cost(local, current)
@@ -705,7 +708,11 @@ def _with_hits(problem: SegmentProblem, solution: SegmentSolution, plan: _HitPla
     it better than ``solution`` once each hit is charged its BIC penalty (the local tests found
     the hits; this keeps a re-solve that lands elsewhere from replacing a better track)."""
     trial = solve_segment(
-        problem, plan.states, plan.kinds, initial_planes=plan.planes, keep_initial_planes=True,
+        problem,
+        plan.states,
+        plan.kinds,
+        initial_planes=plan.planes,
+        keep_initial_planes=True,
         with_covariance=False,
     )
     return trial if _scored(problem, trial)[0] <= _scored(problem, solution)[0] else solution
@@ -760,8 +767,16 @@ def _robust_pass(
     # The filter run backwards from the track's settled end carries the range the later frames
     # measured into a head the forward filter started with a guessed one; both are always tried.
     backwards = reverse_filter(
-        ballistic_model(ctx.scene, ctx.options), ctx.surfaces, pinhole_rig(ctx.scene), ctx.meas, segment.t,
-        association, segment.state[-1], segment.covariance[-1], kinds == HIT, ctx.options,
+        ballistic_model(ctx.scene, ctx.options),
+        ctx.surfaces,
+        pinhole_rig(ctx.scene),
+        ctx.meas,
+        segment.t,
+        association,
+        segment.state[-1],
+        segment.covariance[-1],
+        kinds == HIT,
+        ctx.options,
     )
     backwards = np.where(np.isfinite(backwards), backwards, states)
     starts = [(states, kinds, seed_planes, True), (backwards, kinds, None, False)]
@@ -815,7 +830,197 @@ def _robust_pass(
             alternative_score, _ = _scored(problem, alternative)
             if alternative_score < score:
                 robust, score = alternative, alternative_score
+        robust, score = _contact_searched(ctx, segment, problem, association, robust, score)
     return robust, problem, all_depth, score
+
+
+CONTACT_STARTS = 4
+"""Contact hypotheses a depth-poor segment is solved from (the best, CONTACT_SEPARATION apart)."""
+CONTACT_MAX_CHI2_PER_DOF = 4.0
+CONTACT_SEPARATION = 4
+CONTACT_REFINED = 2
+CONTACT_MIN_GAIN = 4.0
+"""χ² a contact reading must gain to replace the track: where a far wall's contact time is weakly
+observed, two readings tie within a unit or two and the tie is no evidence."""
+"""Of those, how many best-scoring solutions get their bounces shifted (``_shifted_bounces``)."""
+
+
+def _contact_searched(
+    ctx: _Context,
+    segment: FilteredSegment,
+    problem: SegmentProblem,
+    association: np.ndarray,
+    robust: SegmentSolution,
+    score: float,
+) -> tuple[SegmentSolution, float]:
+    """A depth-poor segment re-solved from flights through its likeliest plane contacts
+    (``contacts.contact_hypotheses``): a contact pins the range that the pixels leave free, and a
+    track in the wrong basin (short of the wall, or slow and close to the camera) touches none."""
+    hypotheses = _segment_contacts(ctx, segment, association)
+    chosen: list[ContactHypothesis] = []
+    for hypothesis in hypotheses:
+        if hypothesis.chi2_per_dof > CONTACT_MAX_CHI2_PER_DOF or len(chosen) == CONTACT_STARTS:
+            break
+        if all(abs(hypothesis.state - c.state) >= CONTACT_SEPARATION for c in chosen):
+            chosen.append(hypothesis)
+    no_hits = np.zeros(len(segment.t) - 1, dtype=int)
+    solved = []
+    for hypothesis in chosen:
+        start = _contact_flight(ctx, segment.t, robust.states, hypothesis)
+        candidate = solve_segment(problem, start, no_hits, with_covariance=False)
+        # A start metres from the first one needs more iterations than one solve allows.
+        candidate = solve_segment(
+            problem, candidate.states, no_hits, initial_planes=candidate.planes, with_covariance=False
+        )
+        solved.append((_scored(problem, candidate)[0], candidate))
+    solved.sort(key=lambda pair: pair[0])
+    for _, candidate in solved[:CONTACT_REFINED]:
+        candidate, candidate_score = _shifted_bounces(problem, candidate, no_hits)
+        if candidate_score < score - CONTACT_MIN_GAIN:
+            robust, score = candidate, candidate_score
+    return robust, score
+
+
+CONTACT_MISS = 0.3
+"""m: a track this far from a hypothesised contact's plane at its state does not touch it there."""
+CONTACT_REACH_STATES = 20
+
+
+def _repair_by_contacts(
+    ctx: _Context,
+    problem: SegmentProblem,
+    segment: FilteredSegment,
+    solution: SegmentSolution,
+    association: np.ndarray,
+) -> SegmentSolution:
+    """Each likely plane contact the track misses, tried on a window around it: the window
+    re-solved from the flight through the contact (no hit inside), its bounces shifted, and kept
+    where the window and then the whole track score better.  A depthless stretch inside a
+    segment with depth elsewhere has the same free range as a depth-poor segment."""
+    hypotheses = _segment_contacts(ctx, segment, association)
+    tried: list[int] = []
+    last = len(problem.t) - 1
+    for hypothesis in hypotheses:
+        if hypothesis.chi2_per_dof > CONTACT_MAX_CHI2_PER_DOF or len(tried) == CONTACT_STARTS:
+            break
+        k = hypothesis.state
+        plane = ctx.surfaces.planes[hypothesis.plane]
+        if abs(float(solution.states[k, :3] @ plane.normal) - plane.offset) < CONTACT_MISS:
+            continue
+        if any(abs(k - other) < CONTACT_SEPARATION for other in tried):
+            continue
+        tried.append(k)
+        a, b = max(0, k - CONTACT_REACH_STATES), min(last, k + CONTACT_REACH_STATES)
+        local = _window(problem, a, b)
+        if local is None:
+            continue
+        kinds = np.where(solution.kinds[a:b] == HIT, HIT, 0)
+        current = solve_segment(
+            local,
+            solution.states[a : b + 1],
+            kinds,
+            initial_planes=solution.planes[a:b],
+            with_covariance=False,
+        )
+        no_hits = np.zeros(b - a, dtype=int)
+        start = _contact_flight(ctx, problem.t, solution.states, hypothesis)[a : b + 1]
+        trial = solve_segment(local, start, no_hits, with_covariance=False)
+        trial = solve_segment(
+            local, trial.states, no_hits, initial_planes=trial.planes, with_covariance=False
+        )
+        trial, trial_score = _shifted_bounces(local, trial, no_hits)
+        if trial_score > _scored(local, current)[0] - CONTACT_MIN_GAIN:
+            continue
+        plan = _HitPlan.start(solution)
+        plan.splice(a, trial)
+        plan.kinds[a:b] = trial.kinds
+        solution = _with_hits(problem, solution, plan)
+    return solution
+
+
+def _segment_contacts(
+    ctx: _Context, segment: FilteredSegment, association: np.ndarray
+) -> list[ContactHypothesis]:
+    rows = np.flatnonzero(association >= 0)
+    m = association[rows]
+    return contact_hypotheses(
+        pinhole_rig(ctx.scene),
+        ctx.surfaces,
+        np.asarray(ctx.scene.gravity),
+        segment.t,
+        rows,
+        ctx.meas.uv[m],
+        ctx.meas.pixel_sigma[m],
+        ballistic_model(ctx.scene, ctx.options).drag,
+    )
+
+
+def _contact_flight(
+    ctx: _Context, t: np.ndarray, states: np.ndarray, hypothesis: ContactHypothesis
+) -> np.ndarray:
+    """One flight through the contact: arriving with its incoming velocity at the state before it,
+    leaving with the bounced one from the state after, carried on through the motion and bounce
+    model (gravity alone over the fraction of a frame to the contact)."""
+    k = hypothesis.state
+    gravity = np.asarray(ctx.scene.gravity)
+    through = states.copy()
+    flight = states.copy()
+    if k + 1 < len(t):
+        after = float(t[k + 1] - hypothesis.time)
+        through[k + 1] = np.concatenate(
+            [
+                hypothesis.position + hypothesis.velocity_out * after + 0.5 * gravity * after**2,
+                hypothesis.velocity_out + gravity * after,
+            ]
+        )
+        flight[k + 1 :] = _propagated(ctx, through, t, k + 1)[k + 1 :]
+    before = float(hypothesis.time - t[k])
+    through[k] = np.concatenate(
+        [
+            hypothesis.position - hypothesis.velocity_in * before + 0.5 * gravity * before**2,
+            hypothesis.velocity_in - gravity * before,
+        ]
+    )
+    flight[: k + 1] = _propagated(ctx, through, t, k)[: k + 1]
+    return flight
+
+
+BOUNCE_SHIFTS = (-2, -1, 1, 2)
+
+
+def _shifted_bounces(
+    problem: SegmentProblem, solution: SegmentSolution, kinds: np.ndarray
+) -> tuple[SegmentSolution, float]:
+    """Each bounce moved up to two intervals either way, kept where the track then scores better.
+
+    The solver moves a bounce to a neighbouring interval only while the contact drifts there; a
+    start far from the track can leave a wall contact a few frames off with the flight bent
+    around it, which no single step undoes."""
+    best, best_score = solution, _scored(problem, solution)[0]
+    for interval in np.flatnonzero(solution.planes != NO_PLANE):
+        if best.planes[interval] == NO_PLANE:
+            continue
+        moved, moved_score = None, best_score
+        for shift in BOUNCE_SHIFTS:
+            target = interval + shift
+            if not 0 <= target < best.planes.size or best.planes[target] != NO_PLANE or kinds[target] == HIT:
+                continue
+            planes = best.planes.copy()
+            planes[target], planes[interval] = planes[interval], NO_PLANE
+            trial = solve_segment(
+                problem,
+                best.states,
+                kinds,
+                initial_planes=planes,
+                keep_initial_planes=True,
+                with_covariance=False,
+            )
+            trial_score = _scored(problem, trial)[0]
+            if trial_score < moved_score:
+                moved, moved_score = trial, trial_score
+        if moved is not None:
+            best, best_score = moved, moved_score
+    return best, best_score
 
 
 ONLINE_START_LAG = 0.5
@@ -1162,8 +1367,12 @@ def _place_junction_hits(
         if bounce_fill is not None:
             fill_states, fill_planes = bounce_fill
             filled = solve_segment(
-                local, fill_states[a : b + 1], kinds[a:b], initial_planes=fill_planes[a + 1 : b + 1],
-                keep_initial_planes=True, with_covariance=False,
+                local,
+                fill_states[a : b + 1],
+                kinds[a:b],
+                initial_planes=fill_planes[a + 1 : b + 1],
+                keep_initial_planes=True,
+                with_covariance=False,
             )
             if filled.chi2 < base.chi2:
                 base = filled

@@ -358,10 +358,7 @@ def run_filter(
         if best is not None and (
             track is None
             or t - track.last_hit_time >= switch_after
-            or (
-                track.association[-2:] == [-1, -1]
-                and best.hits_in_last(window) > track.hits_in_last(window)
-            )
+            or (track.association[-2:] == [-1, -1] and best.hits_in_last(window) > track.hits_in_last(window))
             or best.confidence_in_last(window, meas.conf)
             >= TAKEOVER_CONFIDENCE_RATIO * track.confidence_in_last(window, meas.conf)
         ):

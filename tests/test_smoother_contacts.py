@@ -1,0 +1,90 @@
+"""Contact hypotheses: the flight through a plane contact fitted from pixels alone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fmograph.camera import project
+from fmograph.sim.scenarios import make_scenario
+from fmograph.smoother.batch import scene_surfaces
+from fmograph.smoother.contacts import anchored_velocity, bounce_matrix, contact_hypotheses
+from fmograph.smoother.setup import pinhole_rig
+
+GRAVITY = np.array([0.0, 0.0, -9.81])
+
+
+def test_bounce_matrix_reverses_the_normal_part_with_restitution_and_slows_the_rest() -> None:
+    normal = np.array([0.0, -1.0, 0.0])
+    bounce = bounce_matrix(normal, restitution=0.8, friction=0.1)
+    np.testing.assert_allclose(bounce @ np.array([2.0, 10.0, -3.0]), [1.8, -8.0, -2.7])
+
+
+@pytest.mark.parametrize("drag", [0.0, 0.02])
+def test_anchored_velocity_recovers_a_bounce_from_exact_pixels(drag: float) -> None:
+    """A ball flying into a front wall (normal −y) from a camera looking down the court: from the
+    contact point and the pixels before and after, the incoming velocity comes out exactly
+    without drag, and within the constant-drag approximation with it."""
+    scene = make_scenario("1", 0).scene
+    rig = pinhole_rig(scene)
+    normal = np.array([0.0, -1.0, 0.0])
+    bounce = bounce_matrix(normal, restitution=0.8, friction=0.1)
+    contact = np.array([3.0, 11.9, 1.5])
+    v_in = np.array([-2.0, 15.0, 1.0])
+    tau = np.arange(-8, 9)[np.arange(-8, 9) != 0] / 60.0
+    after = tau > 0
+
+    def flight(velocity: np.ndarray, dt: float) -> np.ndarray:
+        if drag == 0:
+            return contact + velocity * dt + 0.5 * GRAVITY * dt**2
+        # Fine Euler integration of gravity + drag from the contact, either way in time.
+        p, v = contact.copy(), velocity.copy()
+        steps = 2000
+        h = dt / steps
+        for _ in range(steps):
+            v = v + h * (GRAVITY - drag * np.linalg.norm(v) * v)
+            p = p + h * v
+        return p
+
+    points = np.array([flight(bounce @ v_in if dt > 0 else v_in, dt) for dt in tau])
+    u, v, _ = project(scene, points)
+    velocity, chi2 = anchored_velocity(
+        rig, contact, tau, np.column_stack([u, v]), np.ones(tau.size), GRAVITY, after, bounce, drag
+    )
+    tolerance = 1e-6 if drag == 0 else 0.3
+    np.testing.assert_allclose(velocity, v_in, atol=tolerance)
+    assert chi2 < (1e-9 if drag == 0 else 2.0 * tau.size)
+
+
+def test_contact_hypotheses_find_the_front_wall_contact_from_pixels_alone() -> None:
+    """Scenario 2 (a drive into the front wall), noise-free pixels, no depth: among the five best
+    hypotheses is the front-wall contact, within one frame of the true time and 25 cm of the
+    true point — a range no pixel-only smoother start had."""
+    shot = make_scenario("2", 1)
+    scene = shot.scene
+    front = next(e for e in shot.flight.events if e.plane == "front")
+    frames = np.flatnonzero(shot.in_view)
+    u, v, _ = project(scene, shot.flight.position[frames])
+    surfaces = scene_surfaces(scene)
+    hypotheses = contact_hypotheses(
+        pinhole_rig(scene),
+        surfaces,
+        np.asarray(scene.gravity),
+        shot.flight.t,
+        frames,
+        np.column_stack([u, v]),
+        np.full(frames.size, 0.5),
+        scene.ball.drag_per_metre,
+    )
+    front_index = surfaces.names.index("front")
+    matches = [
+        h
+        for h in hypotheses[:5]
+        if h.plane == front_index
+        and abs(h.time - front.t) <= 1 / scene.camera.fps
+        and np.linalg.norm(h.position - front.position) < 0.25
+    ]
+    assert matches, [(h.state, surfaces.names[h.plane], round(h.chi2_per_dof, 2)) for h in hypotheses[:5]]
+    # The velocity into the wall is the flight's (the speed to 10 %).
+    speed_in = np.linalg.norm(front.velocity_before)
+    assert abs(np.linalg.norm(matches[0].velocity_in) - speed_in) < 0.1 * speed_in
