@@ -81,8 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     if len(results) > 1 and results[0][0] == 1:
         speedup = (args.games / results[-1][1].run_seconds) / base
         verdict = "met" if speedup >= TARGET_SPEEDUP else "NOT met"
-        print(f"\n{results[-1][0]} workers: {speedup:.2f}× one worker "
-              f"(target ≥ {TARGET_SPEEDUP}×: {verdict}; 'load before' counts other programs on the cores)")
+        print(
+            f"\n{results[-1][0]} workers: {speedup:.2f}× one worker "
+            f"(target ≥ {TARGET_SPEEDUP}×: {verdict}; 'load before' counts other programs on the cores)"
+        )
     return 0
 
 

@@ -56,6 +56,7 @@ class Row:
     ade_noise_cm: float
     ade_track_prior_sigma_cm: float
     ade_noise_sensor_dropout_cm: float
+    ade_track_pixels_cm: float
     rendered: DetectionStats
     noise: DetectionStats
     seconds: float
@@ -101,6 +102,8 @@ def run_one(scenario: str, seed: int, detector: str) -> Row:
         result = track_recording(recording, scene=shot.scene, detector=detector)  # type: ignore[arg-type]
     rendered = result.detections
     without_sigma = replace(rendered, depth_sigma=None)
+    no_depth = np.full(len(rendered), np.nan)
+    pixels_only = replace(rendered, depth=no_depth, depth_sigma=no_depth)
     return Row(
         scenario=scenario,
         seed=seed,
@@ -108,6 +111,7 @@ def run_one(scenario: str, seed: int, detector: str) -> Row:
         ade_noise_cm=100.0 * ade_noise,
         ade_track_prior_sigma_cm=100.0 * ade(smooth(without_sigma, shot.scene), truth),
         ade_noise_sensor_dropout_cm=100.0 * ade_sensor,
+        ade_track_pixels_cm=100.0 * ade(smooth(pixels_only, shot.scene), truth),
         rendered=detection_stats(rendered, shot, near_truth(rendered, shot)),
         noise=detection_stats(noise, shot, np.asarray(labels.is_true)),
         seconds=time.perf_counter() - started,
@@ -120,30 +124,35 @@ def format_table(rows: list[Row], detector: str) -> str:
         "ADE in cm; ratio = track / smooth (issue 6 target <= 1.5); 'prior sigma' = the rendered detections",
         "smoothed with the options' sigma(z) instead of their own depth_sigma; 'sensor' = smooth on the",
         "noise model with the renderer's small/blurred-ball depth dropout; depth = share of true-ball rows",
-        "with a depth; frames = in-view frames with a true-ball row; |dz| = median depth error (cm)",
+        "with a depth; frames = in-view frames with a true-ball row; |dz| = median depth error (cm);",
+        "'pixels' = the rendered detections smoothed with every depth removed (range from physics alone)",
         "",
-        f"{'scen':>4} {'seed':>4} {'track':>7} {'smooth':>7} {'ratio':>6} {'prior σ':>8} {'sensor':>7} | "
+        f"{'scen':>4} {'seed':>4} {'track':>7} {'smooth':>7} {'ratio':>6} {'prior σ':>8} {'sensor':>7} "
+        f"{'pixels':>7} | "
         f"{'depth r':>7} {'depth n':>7} {'frm r':>6} {'frm n':>6} {'|dz| r':>6} {'|dz| n':>6} {'s':>5}",
-        "-" * 110,
+        "-" * 118,
     ]
     for r in rows:
         lines.append(
             f"{r.scenario:>4} {r.seed:>4} {r.ade_track_cm:7.1f} {r.ade_noise_cm:7.1f} {r.ratio:6.2f} "
-            f"{r.ade_track_prior_sigma_cm:8.1f} {r.ade_noise_sensor_dropout_cm:7.1f} | "
+            f"{r.ade_track_prior_sigma_cm:8.1f} {r.ade_noise_sensor_dropout_cm:7.1f} "
+            f"{r.ade_track_pixels_cm:7.1f} | "
             f"{r.rendered.depth_share:7.2f} {r.noise.depth_share:7.2f} "
             f"{r.rendered.frame_share:6.2f} {r.noise.frame_share:6.2f} {r.rendered.depth_error_cm:6.1f} "
             f"{r.noise.depth_error_cm:6.1f} {r.seconds:5.1f}"
         )
-    lines.append("-" * 110)
+    lines.append("-" * 118)
     for scenario in dict.fromkeys(r.scenario for r in rows):
         group = [r for r in rows if r.scenario == scenario]
         track = float(np.median([r.ade_track_cm for r in group]))
         noise = float(np.median([r.ade_noise_cm for r in group]))
         sensor = float(np.median([r.ade_noise_sensor_dropout_cm for r in group]))
+        pixels = float(np.median([r.ade_track_pixels_cm for r in group]))
         verdict = "meets" if track <= 1.5 * noise else "misses"
         lines.append(
             f"scenario {scenario}: median track {track:.1f} cm, smooth {noise:.1f} cm, "
-            f"ratio {track / noise:.2f} ({verdict} the 1.5x target); with sensor dropout {sensor:.1f} cm"
+            f"ratio {track / noise:.2f} ({verdict} the 1.5x target); with sensor dropout {sensor:.1f} cm; "
+            f"rendered, pixels only {pixels:.1f} cm"
         )
     return "\n".join(lines)
 

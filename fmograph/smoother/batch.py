@@ -838,7 +838,7 @@ CONTACT_STARTS = 4
 """Contact hypotheses a depth-poor segment is solved from (the best, CONTACT_SEPARATION apart)."""
 CONTACT_MAX_CHI2_PER_DOF = 4.0
 CONTACT_SEPARATION = 4
-CONTACT_REFINED = 2
+CONTACT_REFINED = 4
 CONTACT_MIN_GAIN = 4.0
 """χ² a contact reading must gain to replace the track: where a far wall's contact time is weakly
 observed, two readings tie within a unit or two and the tie is no evidence."""
@@ -863,19 +863,23 @@ def _contact_searched(
             break
         if all(abs(hypothesis.state - c.state) >= CONTACT_SEPARATION for c in chosen):
             chosen.append(hypothesis)
-    no_hits = np.zeros(len(segment.t) - 1, dtype=int)
     solved = []
+    whole = (0, len(segment.t) - 1)
     for hypothesis in chosen:
-        start = _contact_flight(ctx, segment.t, robust.states, hypothesis)
-        candidate = solve_segment(problem, start, no_hits, with_covariance=False)
-        # A start metres from the first one needs more iterations than one solve allows.
-        candidate = solve_segment(
-            problem, candidate.states, no_hits, initial_planes=candidate.planes, with_covariance=False
-        )
-        solved.append((_scored(problem, candidate)[0], candidate))
-    solved.sort(key=lambda pair: pair[0])
-    for _, candidate in solved[:CONTACT_REFINED]:
-        candidate, candidate_score = _shifted_bounces(problem, candidate, no_hits)
+        # The track's hits may be real (a rally) or stand-ins for missed bounces: both readings.
+        pieces = {whole, _contact_piece(robust.kinds, hypothesis.state)}
+        for piece in sorted(pieces):
+            kinds = _contact_kinds(robust.kinds, piece)
+            start = _contact_flight(ctx, segment.t, robust.states, hypothesis, piece)
+            candidate = solve_segment(problem, start, kinds, with_covariance=False)
+            # A start metres from the first one needs more iterations than one solve allows.
+            candidate = solve_segment(
+                problem, candidate.states, kinds, initial_planes=candidate.planes, with_covariance=False
+            )
+            solved.append((_scored(problem, candidate)[0], candidate, kinds))
+    solved.sort(key=lambda entry: entry[0])
+    for _, candidate, kinds in solved[:CONTACT_REFINED]:
+        candidate, candidate_score = _shifted_bounces(problem, candidate, kinds)
         if candidate_score < score - CONTACT_MIN_GAIN:
             robust, score = candidate, candidate_score
     return robust, score
@@ -894,7 +898,7 @@ def _repair_by_contacts(
     association: np.ndarray,
 ) -> SegmentSolution:
     """Each likely plane contact the track misses, tried on a window around it: the window
-    re-solved from the flight through the contact (no hit inside), its bounces shifted, and kept
+    re-solved from the flight through the contact (no hit in its flight piece), its bounces shifted, and kept
     where the window and then the whole track score better.  A depthless stretch inside a
     segment with depth elsewhere has the same free range as a depth-poor segment."""
     hypotheses = _segment_contacts(ctx, segment, association)
@@ -922,13 +926,14 @@ def _repair_by_contacts(
             initial_planes=solution.planes[a:b],
             with_covariance=False,
         )
-        no_hits = np.zeros(b - a, dtype=int)
-        start = _contact_flight(ctx, problem.t, solution.states, hypothesis)[a : b + 1]
-        trial = solve_segment(local, start, no_hits, with_covariance=False)
+        piece = _contact_piece(solution.kinds, k)
+        trial_kinds = _contact_kinds(solution.kinds, piece)[a:b]
+        start = _contact_flight(ctx, problem.t, solution.states, hypothesis, piece)[a : b + 1]
+        trial = solve_segment(local, start, trial_kinds, with_covariance=False)
         trial = solve_segment(
-            local, trial.states, no_hits, initial_planes=trial.planes, with_covariance=False
+            local, trial.states, trial_kinds, initial_planes=trial.planes, with_covariance=False
         )
-        trial, trial_score = _shifted_bounces(local, trial, no_hits)
+        trial, trial_score = _shifted_bounces(local, trial, trial_kinds)
         if trial_score > _scored(local, current)[0] - CONTACT_MIN_GAIN:
             continue
         plan = _HitPlan.start(solution)
@@ -955,17 +960,40 @@ def _segment_contacts(
     )
 
 
+def _contact_piece(kinds: np.ndarray, k: int) -> tuple[int, int]:
+    """The states (first, last) of the flight piece around the contact after state k: up to the
+    nearest racquet hit on either side.  A hit within CONTACT_SEPARATION intervals of the contact
+    gives way to it (a filter that lost the ball at a wall leaves a hit standing in for the
+    bounce)."""
+    hits = np.flatnonzero(kinds == HIT)
+    hits = hits[np.abs(hits - k) >= CONTACT_SEPARATION]
+    return int(max(hits[hits < k] + 1, default=0)), int(min(hits[hits > k], default=kinds.size))
+
+
+def _contact_kinds(kinds: np.ndarray, piece: tuple[int, int]) -> np.ndarray:
+    """The hits outside the contact's piece kept, none inside it."""
+    kept = np.where(kinds == HIT, HIT, 0)
+    kept[piece[0] : piece[1]] = 0
+    return kept
+
+
 def _contact_flight(
-    ctx: _Context, t: np.ndarray, states: np.ndarray, hypothesis: ContactHypothesis
+    ctx: _Context,
+    t: np.ndarray,
+    states: np.ndarray,
+    hypothesis: ContactHypothesis,
+    piece: tuple[int, int],
 ) -> np.ndarray:
-    """One flight through the contact: arriving with its incoming velocity at the state before it,
-    leaving with the bounced one from the state after, carried on through the motion and bounce
-    model (gravity alone over the fraction of a frame to the contact)."""
+    """``states`` with the piece (first, last state) replaced by one flight through the contact:
+    arriving with its incoming velocity at the state before it, leaving with the bounced one from
+    the state after, carried on through the motion and bounce model (gravity alone over the
+    fraction of a frame to the contact)."""
     k = hypothesis.state
+    first, last = piece
     gravity = np.asarray(ctx.scene.gravity)
     through = states.copy()
     flight = states.copy()
-    if k + 1 < len(t):
+    if k + 1 <= last:
         after = float(t[k + 1] - hypothesis.time)
         through[k + 1] = np.concatenate(
             [
@@ -973,7 +1001,7 @@ def _contact_flight(
                 hypothesis.velocity_out + gravity * after,
             ]
         )
-        flight[k + 1 :] = _propagated(ctx, through, t, k + 1)[k + 1 :]
+        flight[k + 1 : last + 1] = _propagated(ctx, through, t, k + 1)[k + 1 : last + 1]
     before = float(hypothesis.time - t[k])
     through[k] = np.concatenate(
         [
@@ -981,7 +1009,7 @@ def _contact_flight(
             hypothesis.velocity_in - gravity * before,
         ]
     )
-    flight[: k + 1] = _propagated(ctx, through, t, k)[: k + 1]
+    flight[first : k + 1] = _propagated(ctx, through, t, k)[first : k + 1]
     return flight
 
 
