@@ -616,17 +616,10 @@ def _repair_depth_runs(
         after = agreeing[(agreeing > last) & (agreeing <= last + REPAIR_REACH_STATES)]
         a = max(0, int(before[-1] if before.size else first) - REPAIR_MARGIN_STATES)
         b = min(len(problem.t) - 1, int(after[0] if after.size else last) + REPAIR_MARGIN_STATES)
-        local = _window(problem, a, b)
-        if local is None:
+        windowed = _current_window(problem, solution, a, b)
+        if windowed is None:
             continue
-        kinds = np.where(solution.kinds[a:b] == HIT, HIT, 0)
-        current = solve_segment(
-            local,
-            solution.states[a : b + 1],
-            kinds,
-            initial_planes=solution.planes[a:b],
-            with_covariance=False,
-        )
+        local, kinds, current = windowed
         best, best_cost = None, _truncated_cost(local, current)
         stretch = (max(a, first - REPAIR_MARGIN_STATES), min(b, last + REPAIR_MARGIN_STATES))
         for start in _launch_starts(
@@ -642,6 +635,21 @@ def _repair_depth_runs(
         plan.splice(a, best)
         solution = _with_hits(problem, solution, plan)
     return solution
+
+
+def _current_window(
+    problem: SegmentProblem, solution: SegmentSolution, a: int, b: int
+) -> tuple[SegmentProblem, np.ndarray, SegmentSolution] | None:
+    """The window a..b of the problem, its hits, and the track re-solved on it (the baseline a
+    window re-solve from another start must beat); None if too few measurements fall in it."""
+    local = _window(problem, a, b)
+    if local is None:
+        return None
+    kinds = np.where(solution.kinds[a:b] == HIT, HIT, 0)
+    current = solve_segment(
+        local, solution.states[a : b + 1], kinds, initial_planes=solution.planes[a:b], with_covariance=False
+    )
+    return local, kinds, current
 
 
 def _depth_points(ctx: _Context, association: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -915,17 +923,10 @@ def _repair_by_contacts(
             continue
         tried.append(k)
         a, b = max(0, k - CONTACT_REACH_STATES), min(last, k + CONTACT_REACH_STATES)
-        local = _window(problem, a, b)
-        if local is None:
+        windowed = _current_window(problem, solution, a, b)
+        if windowed is None:
             continue
-        kinds = np.where(solution.kinds[a:b] == HIT, HIT, 0)
-        current = solve_segment(
-            local,
-            solution.states[a : b + 1],
-            kinds,
-            initial_planes=solution.planes[a:b],
-            with_covariance=False,
-        )
+        local, _, current = windowed
         piece = _contact_piece(solution.kinds, k)
         trial_kinds = _contact_kinds(solution.kinds, piece)[a:b]
         start = _contact_flight(ctx, problem.t, solution.states, hypothesis, piece)[a : b + 1]
