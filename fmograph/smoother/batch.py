@@ -11,7 +11,7 @@ from factors.bounce import ContactPlane, contact_time
 from factors.measurement import pixel_depth_residual
 from fmograph.camera import centre_depth_from_surface, unproject
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Scene, Track
-from fmograph.smoother.contacts import ContactHypothesis, contact_hypotheses
+from fmograph.smoother.contacts import CONTACT_HALF_WINDOW, ContactHypothesis, contact_hypotheses
 from fmograph.smoother.filter import (
     NO_PLANE,
     TAKEOVER_CONFIDENCE_RATIO,
@@ -896,6 +896,9 @@ def _contact_searched(
 CONTACT_MISS = 0.3
 """m: a track this far from a hypothesised contact's plane at its state does not touch it there."""
 CONTACT_REACH_STATES = 20
+CONTACT_MAX_NEAR_DEPTHS = 3
+"""A contact with this many depths within CONTACT_HALF_WINDOW states is not tried inside a segment:
+the repair is for depthless stretches, and where depth pins the range a re-solve only costs time."""
 
 
 def _repair_by_contacts(
@@ -910,6 +913,7 @@ def _repair_by_contacts(
     where the window and then the whole track score better.  A depthless stretch inside a
     segment with depth elsewhere has the same free range as a depth-poor segment."""
     hypotheses = _segment_contacts(ctx, segment, association)
+    depth_state = problem.meas_state[problem.meas_has_depth]
     tried: list[int] = []
     last = len(problem.t) - 1
     for hypothesis in hypotheses:
@@ -919,6 +923,8 @@ def _repair_by_contacts(
         plane = ctx.surfaces.planes[hypothesis.plane]
         if abs(float(solution.states[k, :3] @ plane.normal) - plane.offset) < CONTACT_MISS:
             continue
+        if np.count_nonzero(np.abs(depth_state - k) <= CONTACT_HALF_WINDOW) >= CONTACT_MAX_NEAR_DEPTHS:
+            continue  # depths around it already pin the range there
         if any(abs(k - other) < CONTACT_SEPARATION for other in tried):
             continue
         tried.append(k)
