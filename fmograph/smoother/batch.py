@@ -412,8 +412,10 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
     for first, last in segment.junctions:
         kinds[(first + last) // 2] = HIT
         filter_planes[first : last + 1] = NO_PLANE
+    # Plane contacts the pixels suggest: starts for a depth-poor segment, repairs for depthless stretches.
+    contacts = _segment_contacts(ctx, segment, association)
     robust, robust_problem, all_depth, _ = _robust_pass(
-        ctx, segment, association, segment.state.copy(), kinds, filter_planes
+        ctx, segment, association, segment.state.copy(), kinds, filter_planes, contacts
     )
     if segment.junctions:
         robust = _with_hits(
@@ -427,7 +429,7 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
             robust = _with_hits(robust_problem, robust, plan)
     robust = _pruned(ctx, robust_problem, robust)
     repaired = _repair_depth_runs(ctx, robust_problem, segment, robust, association)
-    repaired = _repair_by_contacts(ctx, robust_problem, segment, repaired, association)
+    repaired = _repair_by_contacts(ctx, robust_problem, repaired, contacts)
     if repaired is not robust:
         robust = _pruned(ctx, robust_problem, repaired)
     kinds = np.where(robust.kinds == HIT, HIT, 0)
@@ -755,6 +757,7 @@ def _robust_pass(
     states: np.ndarray,
     kinds: np.ndarray,
     seed_planes: np.ndarray,
+    contacts: list[ContactHypothesis],
 ) -> tuple[SegmentSolution, SegmentProblem, np.ndarray, float]:
     """Every associated candidate and depth, Cauchy-weighted, solved from several starts.
 
@@ -838,7 +841,7 @@ def _robust_pass(
             alternative_score, _ = _scored(problem, alternative)
             if alternative_score < score:
                 robust, score = alternative, alternative_score
-        robust, score = _contact_searched(ctx, segment, problem, association, robust, score)
+        robust, score = _contact_searched(ctx, segment, problem, contacts, robust, score)
     return robust, problem, all_depth, score
 
 
@@ -847,24 +850,24 @@ CONTACT_STARTS = 4
 CONTACT_MAX_CHI2_PER_DOF = 4.0
 CONTACT_SEPARATION = 4
 CONTACT_REFINED = 4
+"""Of those solutions, how many best-scoring ones get their bounces shifted (``_shifted_bounces``)."""
 CONTACT_MIN_GAIN = 4.0
 """χ² a contact reading must gain to replace the track: where a far wall's contact time is weakly
 observed, two readings tie within a unit or two and the tie is no evidence."""
-"""Of those, how many best-scoring solutions get their bounces shifted (``_shifted_bounces``)."""
 
 
 def _contact_searched(
     ctx: _Context,
     segment: FilteredSegment,
     problem: SegmentProblem,
-    association: np.ndarray,
+    hypotheses: list[ContactHypothesis],
     robust: SegmentSolution,
     score: float,
 ) -> tuple[SegmentSolution, float]:
     """A depth-poor segment re-solved from flights through its likeliest plane contacts
-    (``contacts.contact_hypotheses``): a contact pins the range that the pixels leave free, and a
-    track in the wrong basin (short of the wall, or slow and close to the camera) touches none."""
-    hypotheses = _segment_contacts(ctx, segment, association)
+    (``contacts.contact_hypotheses``, best first): a contact pins the range that the pixels leave
+    free, and a track in the wrong basin (short of the wall, or slow and close to the camera)
+    touches none."""
     chosen: list[ContactHypothesis] = []
     for hypothesis in hypotheses:
         if hypothesis.chi2_per_dof > CONTACT_MAX_CHI2_PER_DOF or len(chosen) == CONTACT_STARTS:
@@ -879,11 +882,7 @@ def _contact_searched(
         for piece in sorted(pieces):
             kinds = _contact_kinds(robust.kinds, piece)
             start = _contact_flight(ctx, segment.t, robust.states, hypothesis, piece)
-            candidate = solve_segment(problem, start, kinds, with_covariance=False)
-            # A start metres from the first one needs more iterations than one solve allows.
-            candidate = solve_segment(
-                problem, candidate.states, kinds, initial_planes=candidate.planes, with_covariance=False
-            )
+            candidate = _solved_from_afar(problem, start, kinds)
             solved.append((_scored(problem, candidate)[0], candidate, kinds))
     solved.sort(key=lambda entry: entry[0])
     for _, candidate, kinds in solved[:CONTACT_REFINED]:
@@ -904,15 +903,14 @@ the repair is for depthless stretches, and where depth pins the range a re-solve
 def _repair_by_contacts(
     ctx: _Context,
     problem: SegmentProblem,
-    segment: FilteredSegment,
     solution: SegmentSolution,
-    association: np.ndarray,
+    hypotheses: list[ContactHypothesis],
 ) -> SegmentSolution:
-    """Each likely plane contact the track misses, tried on a window around it: the window
-    re-solved from the flight through the contact (no hit in its flight piece), its bounces shifted, and kept
-    where the window and then the whole track score better.  A depthless stretch inside a
-    segment with depth elsewhere has the same free range as a depth-poor segment."""
-    hypotheses = _segment_contacts(ctx, segment, association)
+    """Each likely plane contact (best first) the track misses in a depthless stretch, tried on a
+    window around it: the window re-solved from the flight through the contact (no hit in its
+    flight piece), its bounces shifted, and kept where the window and then the whole track score
+    better.  A depthless stretch inside a segment with depth elsewhere has the same free range as
+    a depth-poor segment."""
     depth_state = problem.meas_state[problem.meas_has_depth]
     tried: list[int] = []
     last = len(problem.t) - 1
@@ -936,10 +934,7 @@ def _repair_by_contacts(
         piece = _contact_piece(solution.kinds, k)
         trial_kinds = _contact_kinds(solution.kinds, piece)[a:b]
         start = _contact_flight(ctx, problem.t, solution.states, hypothesis, piece)[a : b + 1]
-        trial = solve_segment(local, start, trial_kinds, with_covariance=False)
-        trial = solve_segment(
-            local, trial.states, trial_kinds, initial_planes=trial.planes, with_covariance=False
-        )
+        trial = _solved_from_afar(local, start, trial_kinds)
         trial, trial_score = _shifted_bounces(local, trial, trial_kinds)
         if trial_score > _scored(local, current)[0] - CONTACT_MIN_GAIN:
             continue
@@ -948,6 +943,13 @@ def _repair_by_contacts(
         plan.kinds[a:b] = trial.kinds
         solution = _with_hits(problem, solution, plan)
     return solution
+
+
+def _solved_from_afar(problem: SegmentProblem, start: np.ndarray, kinds: np.ndarray) -> SegmentSolution:
+    """A solve continued once from where it stopped: a start metres from the track needs more
+    iterations than one solve allows."""
+    first = solve_segment(problem, start, kinds, with_covariance=False)
+    return solve_segment(problem, first.states, kinds, initial_planes=first.planes, with_covariance=False)
 
 
 def _segment_contacts(
@@ -998,24 +1000,18 @@ def _contact_flight(
     k = hypothesis.state
     first, last = piece
     gravity = np.asarray(ctx.scene.gravity)
+
+    def from_contact(velocity: np.ndarray, dt: float) -> np.ndarray:
+        return np.concatenate(
+            [hypothesis.position + velocity * dt + 0.5 * gravity * dt**2, velocity + gravity * dt]
+        )
+
     through = states.copy()
     flight = states.copy()
     if k + 1 <= last:
-        after = float(t[k + 1] - hypothesis.time)
-        through[k + 1] = np.concatenate(
-            [
-                hypothesis.position + hypothesis.velocity_out * after + 0.5 * gravity * after**2,
-                hypothesis.velocity_out + gravity * after,
-            ]
-        )
+        through[k + 1] = from_contact(hypothesis.velocity_out, float(t[k + 1] - hypothesis.time))
         flight[k + 1 : last + 1] = _propagated(ctx, through, t, k + 1)[k + 1 : last + 1]
-    before = float(hypothesis.time - t[k])
-    through[k] = np.concatenate(
-        [
-            hypothesis.position - hypothesis.velocity_in * before + 0.5 * gravity * before**2,
-            hypothesis.velocity_in - gravity * before,
-        ]
-    )
+    through[k] = from_contact(hypothesis.velocity_in, float(t[k] - hypothesis.time))
     flight[first : k + 1] = _propagated(ctx, through, t, k)[first : k + 1]
     return flight
 
