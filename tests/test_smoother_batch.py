@@ -185,6 +185,25 @@ def test_one_ball_per_frame_trims_or_drops_overlapping_tracks() -> None:
     assert tail.frame[first] == 57 and tail.frame[last] == 58
 
 
+def test_one_ball_per_frame_gives_shared_frames_to_the_track_the_detector_believes() -> None:
+    """A tentative that took over from a track on a distractor keeps the frames both held when
+    its detections there are the surer ones; the earlier track ends where it starts."""
+    from dataclasses import replace
+
+    distractor, ball = _segment(35, 42), _segment(38, 80)
+    # Measurement rows: the distractor's are 0…7, the ball's 100…142.
+    distractor = replace(distractor, association=np.arange(8))
+    ball = replace(ball, association=100 + np.arange(43))
+    conf = np.full(200, 0.75)
+    conf[:8] = [0.55, 0.56, 0.58, 0.3, 0.2, 0.25, 0.24, 0.27]
+    kept = one_ball_per_frame([distractor, ball], conf)
+    assert [(int(s.frame[0]), int(s.frame[-1])) for s in kept] == [(35, 37), (38, 80)]
+    assert kept[0].junctions == ()  # the distractor's junction lay in the frames it gave up
+    # Equal belief (a detector without confidences) keeps the earlier track's frames.
+    kept = one_ball_per_frame([distractor, ball], np.full(200, 0.5))
+    assert [(int(s.frame[0]), int(s.frame[-1])) for s in kept] == [(35, 42), (43, 80)]
+
+
 def test_prune_hits_takes_out_a_hit_the_flight_does_not_need_and_keeps_a_real_one() -> None:
     """A spurious hit put into a good solution of a hit-free flight is removed; a rally's true
     racquet hit survives the same test."""

@@ -105,7 +105,7 @@ def smooth_batch(
         lambda x, P, dt: predict(model, ctx.surfaces, x, P, dt, options),
         ctx.surfaces.planes,
     )
-    segments = one_ball_per_frame(segments)
+    segments = one_ball_per_frame(segments, meas.conf)
 
     n_rows = len(detections)
     accepted = np.zeros(n_rows, dtype=bool)
@@ -260,22 +260,69 @@ def join_segments(
     return joined
 
 
-def one_ball_per_frame(segments: list[FilteredSegment]) -> list[FilteredSegment]:
+def one_ball_per_frame(
+    segments: list[FilteredSegment], conf: np.ndarray | None = None
+) -> list[FilteredSegment]:
     """Resolve tracks that overlap in time: at most one of them is the ball in any frame.
 
     Overlaps come from a tentative's history when it takes over (its first frames precede the
     switch).  The later track gives up the frames the earlier one holds; a track left with
-    fewer than half of its frames is dropped whole (its detections stay rejected).
+    fewer than half of its frames is dropped whole (its detections stay rejected).  With the
+    detector's confidence ``conf`` (per measurement), the frames both hold go to the track
+    whose detections there the detector believes more: a tentative that took over from a
+    track following a distractor (a player's hand) followed the ball over those frames, and
+    the earlier track then ends where the later one starts.
     """
     kept: list[FilteredSegment] = []
     for segment in sorted(segments, key=lambda s: int(s.frame[0])):
         if kept and segment.frame[0] <= kept[-1].frame[-1]:
-            start = int(np.searchsorted(segment.frame, kept[-1].frame[-1], side="right"))
+            previous = kept[-1]
+            if conf is not None and _believed_over(segment, previous, conf):
+                stop = int(np.searchsorted(previous.frame, segment.frame[0]))
+                if stop >= 2:
+                    kept[-1] = _head(previous, stop)
+                else:
+                    kept.pop()
+                kept.append(segment)
+                continue
+            start = int(np.searchsorted(segment.frame, previous.frame[-1], side="right"))
             if start >= 0.5 * len(segment.frame) or len(segment.frame) - start < 2:
                 continue
             segment = _tail(segment, start)
         kept.append(segment)
     return kept
+
+
+def _believed_over(later: FilteredSegment, earlier: FilteredSegment, conf: np.ndarray) -> bool:
+    """Whether the detector is surer of ``later``'s detections than of ``earlier``'s in the frames
+    both tracks hold (each needs two detections there; equal confidences keep the earlier)."""
+    first, last = int(later.frame[0]), int(earlier.frame[-1])
+
+    def confidences(segment: FilteredSegment) -> np.ndarray:
+        inside = (segment.frame >= first) & (segment.frame <= last) & (segment.association >= 0)
+        return conf[segment.association[inside]]
+
+    mine, theirs = confidences(later), confidences(earlier)
+    return mine.size >= 2 and theirs.size >= 2 and float(np.mean(mine)) > float(np.mean(theirs))
+
+
+def _head(segment: FilteredSegment, stop: int) -> FilteredSegment:
+    """The segment's states before ``stop``."""
+    junctions = tuple((a, b) for a, b in segment.junctions if b < stop - 1)
+    bounce_fill = None
+    if segment.bounce_fill is not None:
+        bounce_fill = (segment.bounce_fill[0][:stop], segment.bounce_fill[1][:stop])
+    return FilteredSegment(
+        frame=segment.frame[:stop],
+        t=segment.t[:stop],
+        state=segment.state[:stop],
+        covariance=segment.covariance[:stop],
+        association=segment.association[:stop],
+        depth_used=segment.depth_used[:stop],
+        bounce_plane=segment.bounce_plane[:stop],
+        junctions=junctions,
+        bounce_fill=bounce_fill,
+    )
 
 
 def _tail(segment: FilteredSegment, start: int) -> FilteredSegment:
