@@ -283,6 +283,7 @@ class DetectionVerdicts:
     ``mahalanobis`` is the distance of the detection from its predicted
     measurement under the predicted covariance (NaN where not computed);
     ``reason`` is ``""`` for accepted rows, else e.g. ``"gate"``, ``"other_candidate"``,
+    ``"undone"`` (inside the batch track's gates, left out because taking it made the track worse),
     ``"depth_only"`` (pixel kept, depth dropped), ``"outside_track"``.
     """
 

@@ -78,6 +78,49 @@ def test_outlier_heavy_case_keeps_the_ball() -> None:
     assert _ade(track, shot) < 0.25
 
 
+def test_depths_read_behind_the_ball_are_dropped_sooner_than_depths_in_front() -> None:
+    """A depth the matcher read through the ball (a player behind it, not a court plane) lies
+    behind the track: 4.2 σ behind (≈ 3.5 σ of its leave-one-out residual, whose σ is ≈ 1.2 σ
+    here), with 1–4 m to the plane behind the ball, the bleed posterior drops it (its boundary
+    is near 3 σ there), while the same offset in front of the ball (no bleed can be there) is
+    left to the symmetric 3.9 σ gate, which keeps most of them.  The rows are where depths are
+    dense (nearer than 8 m), so the leave-one-out σ stays close to σ."""
+    from fmograph.smoother.options import SmootherOptions
+    from fmograph.smoother.setup import prepare_measurements
+
+    shot, detections, labels = simulated_case("4", 0, NoiseParams(depth_bleed=0.0))
+    options = SmootherOptions()
+    true_depth = surface_depth(shot.scene, shot.flight.position[detections.frame])
+    sigma = options.depth_sigma_base + options.depth_sigma_per_m2 * true_depth**2
+    span = prepare_measurements(detections, shot.scene, options).background - true_depth
+    candidates = labels.is_true & np.asarray(detections.has_depth) & (true_depth < 8.0)
+    with_depth = np.flatnonzero(candidates & (span > 1.0) & (span < 4.0))
+    chosen = with_depth[2:-2:3]  # one in three, clear of the stretch's ends
+    assert chosen.size >= 5
+    kept = {}
+    for side, sign in (("behind", +1.0), ("in front", -1.0)):
+        depth = np.array(detections.depth, copy=True)
+        depth[chosen] = true_depth[chosen] + sign * 4.2 * sigma[chosen]
+        track = smooth_batch(replace(detections, depth=depth), shot.scene, options=options)
+        assert track.verdicts.accepted[chosen].all()  # the pixels stay either way
+        kept[side] = float(np.mean(track.verdicts.depth_accepted[chosen]))
+    # With the symmetric gate alone all seven depths behind were kept.
+    assert kept["behind"] <= 0.2
+    assert kept["in front"] >= kept["behind"] + 0.4
+
+
+def test_verdict_reasons_agree_with_acceptance() -> None:
+    """An empty reason means accepted, and every accepted row has one (or depth_only): in rally
+    seed 0 the final scoring took two detections the track then left out (taking them made it
+    worse), which were reported with an empty reason but not accepted."""
+    shot, detections, _ = simulated_case("rally", 0)
+    verdicts = smooth_batch(detections, shot.scene).verdicts
+    reason = np.asarray(verdicts.reason)
+    np.testing.assert_array_equal(reason == "", verdicts.accepted & ~(reason == "depth_only"))
+    assert set(reason[verdicts.accepted]) <= {"", "depth_only"}
+    assert np.any(reason == "undone")
+
+
 def test_pixels_only_track_follows_the_image() -> None:
     """No depth at all: the track still follows the ball in the image, every frame.
 

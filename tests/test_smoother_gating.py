@@ -73,3 +73,36 @@ def test_kalman_update_is_the_joseph_form() -> None:
     I_KH = np.eye(6) - K @ H
     np.testing.assert_allclose(P_new, I_KH @ P @ I_KH.T + K @ R @ K.T, rtol=1e-9, atol=1e-12)
     np.testing.assert_array_equal(P_new, P_new.T)
+
+
+def test_a_depth_is_a_bleed_where_the_two_component_posterior_says_so() -> None:
+    """The bleed test is Bayes' rule between the ball's Gaussian reading and a bleed spread
+    uniformly up to the plane behind (blurred by the same noise): checked against the posterior
+    computed by hand, and it never calls a depth in front of the track a bleed."""
+    from math import erf, exp, pi, sqrt
+
+    from fmograph.smoother.gating import bleed_more_likely
+
+    sigma, span, rate = 0.3, 3.0, 0.05
+    behind = np.linspace(-1.5, 1.5, 301)
+    decided = bleed_more_likely(behind, np.full(behind.shape, sigma**2), np.full(behind.shape, span), rate)
+    def ball_density(d: float) -> float:
+        return (1 - rate) * exp(-0.5 * (d / sigma) ** 2) / (sqrt(2 * pi) * sigma)
+
+    def bleed_density(d: float) -> float:
+        cdf = lambda x: 0.5 * (1.0 + erf(x / sqrt(2.0)))  # noqa: E731
+        return rate * (cdf(d / sigma) - cdf((d - span) / sigma)) / span
+
+    by_hand = [d > 0 and bleed_density(d) > ball_density(d) for d in behind]
+    np.testing.assert_array_equal(decided, by_hand)
+    assert not decided[behind < 0].any()
+    # For a few metres of span the boundary sits near 3σ behind, inside the 3.9σ χ² gate.
+    boundary = behind[np.argmax(decided)] / sigma
+    assert 2.7 < boundary < 3.2
+    # A wider spread of possible bleeds (a far wall) makes any one bleed less likely: the gate widens.
+    wide = bleed_more_likely(behind, np.full(behind.shape, sigma**2), np.full(behind.shape, 30.0), rate)
+    assert behind[np.argmax(wide)] > behind[np.argmax(decided)]
+    # No room behind (the track at or beyond the plane): nothing is a bleed; nor, with a span far
+    # under σ (the ball at the wall), is a depth just behind it: the two readings coincide.
+    assert not bleed_more_likely(np.array([1.0]), np.array([sigma**2]), np.array([0.0]), rate)[0]
+    assert not bleed_more_likely(np.linspace(0.01, 0.9, 90), sigma**2, 0.05, rate).any()

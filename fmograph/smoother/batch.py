@@ -21,7 +21,7 @@ from fmograph.smoother.filter import (
     run_filter,
 )
 from fmograph.smoother.forecast import forecast_states
-from fmograph.smoother.gating import candidate_innovations
+from fmograph.smoother.gating import NO_BACKGROUND_DEPTH, bleed_more_likely, candidate_innovations
 from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, solve_segment
 from fmograph.smoother.launch import LAUNCH_STATES, fitted_state, launch_velocity
 from fmograph.smoother.options import SmootherOptions
@@ -497,6 +497,10 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
         previous = (solution, association, depth_used)
         association, depth_used = new_association, new_depth
     _, _, index, distance2, reason = _reassociate(ctx, segment, solution, association, depth_used)
+    # A candidate the last scoring would take but the track does not use: taking it made the
+    # track worse (``_regressed``) or the re-association ran out of iterations.
+    kept = association[ctx.meas.frame[index] - int(segment.frame[0])] == index
+    reason = np.where((reason == "") & ~kept, UNDONE, reason)
     return _SegmentResult(solution, association, depth_used, index, distance2, reason)
 
 
@@ -519,6 +523,10 @@ def _regressed(
     problem = _problem(ctx, segment, union, union_depth.astype(bool))
     return _scored(problem, new)[0] > _scored(problem, old)[0]
 
+
+UNDONE = "undone"
+"""Verdict reason of a detection inside the gates of the final track that the track leaves out:
+re-associating it made the track's truncated χ² worse, or the re-association ran out of rounds."""
 
 HEAD_WINDOW_FRAMES = 40
 HEAD_ANCHORS = (10, 20, 30)
@@ -1317,6 +1325,13 @@ def _reassociate(
     on_background = np.abs(measured[:, 2] - background) < np.maximum(2.0 * depth_sigma, 0.05)
     in_front = (background - predicted_depth) > 3.0 * np.sqrt(np.maximum(S[:, 2, 2], 1e-12))
     bleed_like = has_depth & on_background & in_front
+    # Elsewhere (a player's body, a ball too small for the matcher) the bleed lies between the ball
+    # and the plane behind: the two-component test on the leave-one-out residual.
+    loo_scale = np.where(included_depth, R[:, 2, 2] / depth_var, 1.0)
+    behind_plane = np.where(np.isfinite(background), background, NO_BACKGROUND_DEPTH) - predicted_depth
+    bleed_like |= has_depth & bleed_more_likely(
+        -residual[:, 2] * loo_scale, depth_var * loo_scale**2, behind_plane, options.depth_bleed_rate
+    )
     joint_d2 = pixel_d2.copy()
     both = has_depth
     if np.any(both):

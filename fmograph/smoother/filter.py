@@ -17,7 +17,7 @@ from factors.bounce import ContactPlane, contact_time, propagate_bounce_with_jac
 from factors.measurement import PinholeRig
 from factors.motion import BallisticModel
 from fmograph.camera import first_plane_depth
-from fmograph.smoother.gating import candidate_innovations, kalman_step
+from fmograph.smoother.gating import NO_BACKGROUND_DEPTH, candidate_innovations, kalman_step
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import Measurements
 
@@ -187,10 +187,10 @@ def _ray(rig: PinholeRig, uv: np.ndarray) -> np.ndarray:
 
 
 def _depth_behind(rig: PinholeRig, surfaces: Surfaces, ray_cam: np.ndarray) -> float:
-    """z-depth of the first plane along a camera ray (15 m where it meets none)."""
+    """z-depth of the first plane along a camera ray (NO_BACKGROUND_DEPTH where it meets none)."""
     normals, offsets = surfaces.normals, surfaces.offsets
     depth = float(first_plane_depth(ray_cam, rig.rotation, rig.translation, normals, offsets))
-    return depth if isfinite(depth) else 15.0
+    return depth if isfinite(depth) else NO_BACKGROUND_DEPTH
 
 
 def clear_of_background(rig: PinholeRig, surfaces: Surfaces, meas: Measurements, index: int) -> bool:

@@ -11,10 +11,13 @@ from dataclasses import dataclass
 from math import isfinite, nan
 
 import numpy as np
+from scipy.special import ndtr
 
 from factors.measurement import PinholeRig, pixel_depth_residual, predict_one
 from fmograph.smoother.setup import Measurements
 
+# z-depth (m) taken for "the plane behind" where a camera ray meets no plane (an open side).
+NO_BACKGROUND_DEPTH = 15.0
 # Up to this many candidates the distances are computed in plain floats (closed-form LDLᵀ of the
 # 2×2 / 3×3 innovation covariances); numpy's per-call overhead dominates at these sizes.
 _FEW_CANDIDATES = 8
@@ -169,3 +172,25 @@ def kalman_step(
     noise = np.diag(np.square(sigmas))
     x_new, P_new = kalman_update(x, P, innov.residual[k, rows], innov.jacobian[k, rows], noise)
     return x_new, P_new, use_depth
+
+
+def bleed_more_likely(
+    behind: np.ndarray | float, variance: np.ndarray | float, span: np.ndarray | float, bleed_rate: float
+) -> np.ndarray:
+    """Whether each depth is more likely a bleed than the ball's own reading.
+
+    A stereo matcher that loses a small ball reads what lies behind it, never in front, so a
+    depth ``behind`` the predicted surface (m, > 0 when farther) is either the ball's reading
+    (Gaussian with the predictive ``variance``) or, with prior rate ``bleed_rate``, a reading of
+    something anywhere on the ``span`` (m) between the ball and the plane behind it: uniform on
+    the span, blurred by the same Gaussian.  True where the bleed's posterior is the larger; a
+    depth in front of the track is never a bleed.  For a few metres of span the boundary sits
+    near 3σ behind (the symmetric χ² gate's is 3.9σ); as the span shrinks below σ (a ball at
+    the wall) the two readings coincide and the prior keeps the ball's.
+    """
+    behind, variance, span = (np.asarray(a, dtype=float) for a in (behind, variance, span))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sd = np.sqrt(variance)
+        ball = (1.0 - bleed_rate) * np.exp(-0.5 * (behind / sd) ** 2) / (np.sqrt(2.0 * np.pi) * sd)
+        bleed = bleed_rate * (ndtr(behind / sd) - ndtr((behind - span) / sd)) / span
+        return (behind > 0.0) & (span > 0.0) & (bleed > ball)

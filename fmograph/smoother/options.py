@@ -28,9 +28,15 @@ class SmootherOptions:
     """Stereo depth σ grows with z²: σ_z = z²·σ_disparity/(f·baseline) ≈ 0.004·z² for a ZED 2i."""
 
     depth_bleed_rate: float = 0.05
-    """Prior fraction of a small ball's depths that read the surface behind it instead (stereo
-    sees through a ball a few pixels wide); the online smoother's seeds weigh a depth near the
-    plane behind by it (``filter.seed_depth``)."""
+    """Prior fraction of a small ball's depths that read what lies behind it instead (stereo
+    sees through a ball a few pixels wide: the wall, or a player).  The online smoother's seeds
+    weigh a depth near the plane behind by it (``filter.seed_depth``), and the batch's
+    re-association against the smoothed track drops a depth behind it where the bleed is the
+    likelier reading (``gating.bleed_more_likely``: about 3σ behind instead of the χ² gate's
+    3.9σ); 0 turns that test off.  The filter's and the online smoother's gates, against a
+    prediction whose range may be overconfident after a stretch without depth, keep the χ²
+    gate alone (with the test there too, 20 seeds of sensor-dropout runs lost two to a wrong
+    basin: mean 7.41 → 8.02 cm)."""
 
     size_range_sigma_relative: float | None = 0.5
     """Relative σ of the range implied by the box size, for tracks without depth; None: unused."""
