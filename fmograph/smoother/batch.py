@@ -280,7 +280,7 @@ def one_ball_per_frame(
             if conf is not None and _believed_over(segment, previous, conf):
                 stop = int(np.searchsorted(previous.frame, segment.frame[0]))
                 if stop >= 2:
-                    kept[-1] = _head(previous, stop)
+                    kept[-1] = _slice(previous, 0, stop)
                 else:
                     kept.pop()
                 kept.append(segment)
@@ -288,7 +288,7 @@ def one_ball_per_frame(
             start = int(np.searchsorted(segment.frame, previous.frame[-1], side="right"))
             if start >= 0.5 * len(segment.frame) or len(segment.frame) - start < 2:
                 continue
-            segment = _tail(segment, start)
+            segment = _slice(segment, start, len(segment.frame))
         kept.append(segment)
     return kept
 
@@ -306,39 +306,20 @@ def _believed_over(later: FilteredSegment, earlier: FilteredSegment, conf: np.nd
     return mine.size >= 2 and theirs.size >= 2 and float(np.mean(mine)) > float(np.mean(theirs))
 
 
-def _head(segment: FilteredSegment, stop: int) -> FilteredSegment:
-    """The segment's states before ``stop``."""
-    junctions = tuple((a, b) for a, b in segment.junctions if b < stop - 1)
+def _slice(segment: FilteredSegment, start: int, stop: int) -> FilteredSegment:
+    """The segment's states ``start`` … ``stop − 1``, with the junctions that lie inside them."""
+    junctions = tuple((a - start, b - start) for a, b in segment.junctions if a >= start and b < stop - 1)
     bounce_fill = None
     if segment.bounce_fill is not None:
-        bounce_fill = (segment.bounce_fill[0][:stop], segment.bounce_fill[1][:stop])
+        bounce_fill = (segment.bounce_fill[0][start:stop], segment.bounce_fill[1][start:stop])
     return FilteredSegment(
-        frame=segment.frame[:stop],
-        t=segment.t[:stop],
-        state=segment.state[:stop],
-        covariance=segment.covariance[:stop],
-        association=segment.association[:stop],
-        depth_used=segment.depth_used[:stop],
-        bounce_plane=segment.bounce_plane[:stop],
-        junctions=junctions,
-        bounce_fill=bounce_fill,
-    )
-
-
-def _tail(segment: FilteredSegment, start: int) -> FilteredSegment:
-    """The segment from state ``start`` on."""
-    junctions = tuple((a - start, b - start) for a, b in segment.junctions if a >= start)
-    bounce_fill = None
-    if segment.bounce_fill is not None:
-        bounce_fill = (segment.bounce_fill[0][start:], segment.bounce_fill[1][start:])
-    return FilteredSegment(
-        frame=segment.frame[start:],
-        t=segment.t[start:],
-        state=segment.state[start:],
-        covariance=segment.covariance[start:],
-        association=segment.association[start:],
-        depth_used=segment.depth_used[start:],
-        bounce_plane=segment.bounce_plane[start:],
+        frame=segment.frame[start:stop],
+        t=segment.t[start:stop],
+        state=segment.state[start:stop],
+        covariance=segment.covariance[start:stop],
+        association=segment.association[start:stop],
+        depth_used=segment.depth_used[start:stop],
+        bounce_plane=segment.bounce_plane[start:stop],
         junctions=junctions,
         bounce_fill=bounce_fill,
     )
