@@ -14,6 +14,7 @@ from factors.bounce import (
     propagate_bounce_with_jacobians,
     reflect_matrix,
 )
+from factors.magnus import magnus_increment
 from factors.measurement import (
     PinholeRig,
     depth_sigma,
@@ -23,12 +24,19 @@ from factors.measurement import (
 )
 from factors.motion import BallisticModel
 from factors.numerical import central_difference
-from factors.residuals import bounce_residual, contact_gap_residual, hit_residual, motion_residual
+from factors.residuals import (
+    bounce_residual,
+    contact_gap_residual,
+    hit_residual,
+    lifted_motion_residual,
+    motion_residual,
+)
 
 _ADAPTERS = (
     "bounce_factor",
     "contact_gap_factor",
     "hit_factor",
+    "lifted_motion_factor",
     "measurement_noise",
     "motion_factor",
     "pixel_depth_factor",
@@ -57,6 +65,8 @@ __all__ = [
     "contact_time",
     "depth_sigma",
     "hit_residual",
+    "lifted_motion_residual",
+    "magnus_increment",
     "motion_residual",
     "pixel_depth_residual",
     "pixel_residual",

@@ -18,7 +18,7 @@ import numpy as np
 from factors.bounce import ContactPlane, propagate_bounce, propagate_bounce_with_jacobians
 from factors.measurement import PinholeRig, pixel_depth_residual, pixel_residual
 from factors.motion import STATE_DIM, BallisticModel
-from factors.residuals import contact_gap_residual, hit_residual
+from factors.residuals import contact_gap_residual, hit_residual, lifted_motion_residual
 
 # Usual 95 %-efficiency tuning constants of the M-estimators (in units of σ).
 DEFAULT_ROBUST_K = {"huber": 1.345, "cauchy": 2.3849}
@@ -105,6 +105,23 @@ def motion_factor(
     keys = [key_i, key_j] if key_drag is None else [key_i, key_j, key_drag]
     drag_models = None if key_drag is None else _DragModels(model)
     return _custom(noise, keys, partial(_motion_error, model, float(dt), drag_models), memoise)
+
+
+def lifted_motion_factor(
+    key_i: int,
+    key_j: int,
+    key_lift: int,
+    model: BallisticModel,
+    dt: float,
+    noise: gtsam.noiseModel.Base | None = None,
+) -> gtsam.CustomFactor:
+    """Motion with a spin lift (Vector3 ``s`` under ``key_lift``, :mod:`factors.magnus`):
+    r = x_j − propagate(x_i, dt) − Δ_lift.  One lift variable is shared by the factors of a
+    flight piece; give it a prior (e.g. ``gtsam.PriorFactorVector`` around 0)."""
+    if noise is None:
+        noise = _process_noise(model, dt)
+    error = partial(_lifted_motion_error, model, float(dt))
+    return gtsam.CustomFactor(noise, [key_i, key_j, key_lift], error)
 
 
 def bounce_factor(
@@ -242,6 +259,18 @@ def _motion_error(
     if drag_models is not None:
         jacobians[2] = -d_drag[:, None]
     return x_j - predicted
+
+
+def _lifted_motion_error(
+    model: BallisticModel, dt: float, this: gtsam.CustomFactor, values: gtsam.Values, jacobians: JacobianList
+) -> np.ndarray:
+    keys = this.keys()
+    residual, d_i, d_j, _, d_lift = lifted_motion_residual(
+        model, values.atVector(keys[0]), values.atVector(keys[1]), dt, values.atVector(keys[2])
+    )
+    if jacobians is not None:
+        jacobians[0], jacobians[1], jacobians[2] = d_i, d_j, d_lift
+    return residual
 
 
 def _bounce_error(

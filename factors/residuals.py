@@ -10,6 +10,7 @@ import numpy as np
 
 from factors._batch import as_batch, per_row
 from factors.bounce import ContactPlane, contact_gap, propagate_bounce_with_jacobians
+from factors.magnus import magnus_increment
 from factors.motion import STATE_DIM, BallisticModel
 
 
@@ -21,6 +22,28 @@ def motion_residual(
     end = np.asarray(x_j, dtype=np.float64).reshape(start.shape)
     predicted, d_start, d_drag = model.propagate_with_jacobians(start, dt)
     outputs = (end - predicted, -d_start, _identities(start.shape[0]), -d_drag)
+    return _squeeze(outputs, single)
+
+
+def lifted_motion_residual(
+    model: BallisticModel, x_i: np.ndarray, x_j: np.ndarray, dt: float | np.ndarray, lift: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Motion with a spin lift: r = x_j − propagate(x_i, dt) − Δ_lift (:mod:`factors.magnus`).
+
+    Returns (r, J_i, J_j (N,6,6), J_drag (N,6), J_lift (N,6,3)). Noise: model.Q(dt).
+    """
+    start, single = _pair(x_i, x_j)
+    end = np.asarray(x_j, dtype=np.float64).reshape(start.shape)
+    lift_rows = np.asarray(lift, dtype=np.float64).reshape(start.shape[0], 3)
+    predicted, d_start, d_drag = model.propagate_with_jacobians(start, dt)
+    increment, d_inc_start, d_inc_end, d_inc_lift = magnus_increment(start, end, dt, lift_rows)
+    outputs = (
+        end - predicted - increment,
+        -d_start - d_inc_start,
+        _identities(start.shape[0]) - d_inc_end,
+        -d_drag,
+        -d_inc_lift,
+    )
     return _squeeze(outputs, single)
 
 

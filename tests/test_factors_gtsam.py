@@ -14,6 +14,7 @@ from factors import (
     contact_gap_residual,
     contact_time,
     hit_residual,
+    lifted_motion_residual,
     motion_residual,
     pixel_depth_residual,
     pixel_residual,
@@ -24,6 +25,7 @@ from factors.gtsam_adapters import (
     bounce_factor,
     contact_gap_factor,
     hit_factor,
+    lifted_motion_factor,
     motion_factor,
     pixel_depth_factor,
     pixel_factor,
@@ -48,6 +50,7 @@ def state_key(index: int) -> int:
 
 SURFACE = gtsam.symbol("s", 0)
 DRAG = gtsam.symbol("k", 0)
+LIFT = gtsam.symbol("l", 0)
 
 
 def simulate(start: np.ndarray, frames: int, restitution: float = 0.8, friction: float = 0.1):
@@ -165,6 +168,12 @@ def test_linearised_adapters_equal_the_numpy_jacobians() -> None:
     r, d_i, d_j, d_k = motion_residual(heavier, x_i, x_j, DT)
     factor = motion_factor(state_key(0), state_key(1), MODEL, DT, key_drag=DRAG)
     assert_linearisation_matches(factor, values, r, np.hstack([d_i, d_j, d_k[:, None]]))
+
+    lift = np.array([0.1, -0.2, 0.05])
+    values.insert(LIFT, lift)
+    r, d_i, d_j, _, d_s = lifted_motion_residual(MODEL, x_i, x_j, DT, lift)
+    factor = lifted_motion_factor(state_key(0), state_key(1), LIFT, MODEL, DT)
+    assert_linearisation_matches(factor, values, r, np.hstack([d_i, d_j, d_s]))
 
     falling = np.array([0.1, FLOOR_Y - RADIUS - 0.05, 3.0, 2.0, 6.0, 0.5])
     after = values.atVector(state_key(1))

@@ -15,6 +15,8 @@ from factors import (
     contact_gap_residual,
     contact_time,
     hit_residual,
+    lifted_motion_residual,
+    magnus_increment,
     motion_residual,
     propagate_bounce,
 )
@@ -114,3 +116,36 @@ def test_contact_gap_is_zero_at_a_contact_and_the_clipped_distance_elsewhere() -
 def test_mismatched_pairs_raise() -> None:
     with pytest.raises(ValueError):
         hit_residual(np.zeros((2, 6)), np.zeros((3, 6)), 0.1)
+
+
+@pytest.mark.parametrize("dt", [1 / 60, 0.1, -0.05])
+def test_lifted_motion_residual_and_jacobians(dt: float) -> None:
+    model = BallisticModel(GRAVITY, drag=0.0195)
+    x_i, x_j = random_pairs(3, 4)
+    lift = np.random.default_rng(4).normal(scale=0.3, size=(4, 3))
+    residual, d_i, d_j, d_drag, d_lift = lifted_motion_residual(model, x_i, x_j, dt, lift)
+    plain, _, _, plain_drag = motion_residual(model, x_i, x_j, dt)
+    mean_velocity = 0.5 * (x_i[:, 3:] + x_j[:, 3:])
+    acceleration = np.cross(lift, mean_velocity)
+    np.testing.assert_allclose(residual[:, :3], plain[:, :3] - 0.5 * dt**2 * acceleration, atol=1e-12)
+    np.testing.assert_allclose(residual[:, 3:], plain[:, 3:] - dt * acceleration, atol=1e-12)
+    np.testing.assert_array_equal(d_drag, plain_drag)
+    for derivative, function, at in (
+        (d_i, lambda x: lifted_motion_residual(model, x, x_j, dt, lift)[0], x_i),
+        (d_j, lambda x: lifted_motion_residual(model, x_i, x, dt, lift)[0], x_j),
+        (d_lift, lambda s: lifted_motion_residual(model, x_i, x_j, dt, s)[0], lift),
+    ):
+        np.testing.assert_allclose(derivative, central_difference(function, at), rtol=1e-6, atol=1e-7)
+    # With no lift it is the plain motion residual.
+    np.testing.assert_allclose(lifted_motion_residual(model, x_i, x_j, dt, np.zeros((4, 3)))[0], plain)
+
+
+def test_a_lift_along_the_velocity_does_nothing() -> None:
+    x_i = np.array([0.0, 0.0, 1.0, 10.0, 0.0, 2.0])
+    x_j = x_i + np.array([0.1, 0.0, 0.03, 0.0, 0.0, -0.1])
+    along = 0.4 * (x_i[3:] + x_j[3:]) / np.linalg.norm(x_i[3:] + x_j[3:])
+    increment = magnus_increment(x_i, x_j, 1 / 60, along)[0]
+    np.testing.assert_allclose(increment, 0.0, atol=1e-15)
+    across = magnus_increment(x_i, x_j, 1 / 60, np.array([0.0, 0.2, 0.0]))[0]
+    # Topspin about +y on a ball flying along +x pushes it down (−z): s × v = 0.2·ŷ × 10·x̂.
+    assert across[5] < -0.03 and abs(across[4]) < 1e-12

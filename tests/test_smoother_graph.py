@@ -194,7 +194,8 @@ def test_covariance_is_calibrated_over_seeds(depth_every: int) -> None:
 
 def test_banded_and_gtsam_linear_solvers_agree() -> None:
     """One damped Gauss–Newton step and the marginals, by the vectorised banded solver and by
-    GTSAM's multifrontal elimination of the same whitened factors (bounce, hit, drag, surface)."""
+    GTSAM's multifrontal elimination of the same whitened factors (bounce, hit, drag, surface,
+    the flight pieces' lifts)."""
     from fmograph.smoother import graph
 
     model = BallisticModel(GRAVITY, drag=0.019, accel_psd=1.0)
@@ -214,20 +215,30 @@ def test_banded_and_gtsam_linear_solvers_agree() -> None:
         problem = _problem(
             states, t, model, surfaces, np.random.default_rng(5), depth_every=3, options=options
         )
+        problem = replace(problem, lift_sigma=0.2)
         kinds_now, planes = graph.schedule_bounces(model, surfaces, start, t, kinds)
         surface = np.array([[0.75, 0.1]])
-        lin = graph.linearise(problem, start, kinds_now, planes, surface, 0.019)
-        step = graph._solve_step(problem, lin, start, surface, 0.019, planes, kinds_now, 1e-3)
+        lift = np.tile([0.05, -0.1, 0.02], (69, 1))
+        lin = graph.linearise(problem, start, kinds_now, planes, surface, 0.019, lift)
+        step = graph._solve_step(problem, lin, start, surface, 0.019, lift, planes, kinds_now, 1e-3)
         solution = graph.SegmentSolution(
-            states=start, kinds=kinds_now, planes=planes, surface=surface, drag=0.019, chi2=lin.cost
+            states=start,
+            kinds=kinds_now,
+            planes=planes,
+            surface=surface,
+            drag=0.019,
+            chi2=lin.cost,
+            lift=graph._piecewise(lin.pair_piece, lift),
         )
         graph._attach_covariances(problem, solution, lin)
         results[solver] = (step, solution, kinds_now)
     (step_a, sol_a, kinds_a), (step_b, sol_b, _) = results["banded"], results["gtsam"]
     assert np.any(kinds_a == BOUNCE)
-    np.testing.assert_allclose(step_a[0], step_b[0], rtol=1e-7, atol=1e-10)
-    np.testing.assert_allclose(step_a[1][0], step_b[1][0], rtol=1e-7, atol=1e-10)
-    assert step_a[2] == pytest.approx(step_b[2], rel=1e-6, abs=1e-12)
+    assert step_a.lift.shape == (3, 3)  # before the bounce, between it and the hit, after the hit
+    np.testing.assert_allclose(step_a.states, step_b.states, rtol=1e-7, atol=1e-10)
+    np.testing.assert_allclose(step_a.surface[0], step_b.surface[0], rtol=1e-7, atol=1e-10)
+    assert step_a.drag == pytest.approx(step_b.drag, rel=1e-6, abs=1e-12)
+    np.testing.assert_allclose(step_a.lift, step_b.lift, rtol=1e-6, atol=1e-10)
     np.testing.assert_allclose(sol_a.covariances, sol_b.covariances, rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(sol_a.surface_covariance, sol_b.surface_covariance, rtol=1e-6, atol=1e-12)
 
@@ -337,3 +348,54 @@ def test_only_a_detected_state_is_bounded_in_front_of_the_camera() -> None:
     keys, _, b = _volume_bounds(replace(unseen_middle, meas_state=np.array([0, 1, 2, 5])), states)
     assert keys.tolist() == [2]
     assert b[0, 0] == pytest.approx((0.5 + MIN_RANGE) / VOLUME_SIGMA)
+
+
+def _spun_flight(
+    model: BallisticModel, x0: np.ndarray, count: int, dt: float, lift: np.ndarray
+) -> np.ndarray:
+    """A flight with a Magnus lift s × v, integrated in 64 fine RK4 substeps per frame."""
+
+    def rates(x: np.ndarray) -> np.ndarray:
+        v = x[3:]
+        return np.concatenate([v, model.gravity - model.drag * np.linalg.norm(v) * v + np.cross(lift, v)])
+
+    states, h = [np.asarray(x0, float)], dt / 64
+    for _ in range(count - 1):
+        x = states[-1]
+        for _ in range(64):
+            k1 = rates(x)
+            k2 = rates(x + 0.5 * h * k1)
+            k3 = rates(x + 0.5 * h * k2)
+            k4 = rates(x + h * k3)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        states.append(x)
+    return np.array(states)
+
+
+def test_a_spun_flight_gets_its_lift_and_a_closer_track() -> None:
+    """Spin on a 15 m/s drive across the view (lift 0.3 1/s: 4.5 m/s² across the flight): the
+    lift variable recovers the spin's direction and size across the velocity, and the track is
+    closer to the truth than the same graph without it."""
+    # A smooth flight (low white acceleration), so that an unmodelled lift shows.
+    model = BallisticModel(GRAVITY, drag=0.019, accel_psd=0.1)
+    dt = 1.0 / 60.0
+    t = dt * np.arange(45)
+    lift = np.array([0.0, 0.0, 0.3])  # about the optical axis on a ball flying along +x: a push along +y
+    truth = _spun_flight(model, np.array([-3.0, -0.5, 4.0, 15.0, -4.0, 1.0]), 45, dt, lift)
+    errors, lifts = {}, {}
+    for lift_sigma in (None, 0.5):
+        sol_errors = []
+        for seed in range(4):
+            problem = _problem(truth, t, model, NO_SURFACES, np.random.default_rng(seed))
+            problem = replace(problem, lift_sigma=lift_sigma)
+            start = truth + np.random.default_rng(10 + seed).normal(0, 0.02, truth.shape)
+            sol = solve_segment(problem, start)
+            sol_errors.append(np.mean(np.linalg.norm(sol.states[:, :3] - truth[:, :3], axis=1)))
+            lifts.setdefault(lift_sigma, []).append(sol.lift)
+        errors[lift_sigma] = float(np.mean(sol_errors))
+    assert np.all(lifts[None][0] == 0.0)
+    estimated = np.mean([value.mean(axis=0) for value in lifts[0.5]], axis=0)
+    # Only the part across the velocity acts; along it (mostly +x) the lift stays near the prior's 0.
+    assert estimated[2] == pytest.approx(0.3, rel=0.3)
+    assert abs(estimated[1]) < 0.1
+    assert errors[0.5] < 0.9 * errors[None]  # 2.5 against 2.8 cm

@@ -69,7 +69,10 @@ def _positions_by_frame(track, frames: np.ndarray) -> np.ndarray:
 
 def test_a_lag_covering_the_recording_equals_the_batch_smoother() -> None:
     scene, truth, detections = _clean_case()
-    batch = smooth_batch(detections, scene)
+    # The online window's model: no spin lift and the configured process noise throughout (the
+    # batch's final solve models the lift with less process noise; it may only do better).
+    batch = smooth_batch(detections, scene, options=SmootherOptions(lift_sigma=None, final_accel_psd=None))
+    assert ade(smooth_batch(detections, scene), truth) <= ade(batch, truth)
     online = smooth_online(detections, scene, lag=10.0)
     assert np.array_equal(online.frame, batch.frame)
     difference = np.linalg.norm(_positions_by_frame(online, batch.frame) - batch.position, axis=1)

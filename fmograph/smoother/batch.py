@@ -477,12 +477,34 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
             break
         previous = (solution, association, depth_used)
         association, depth_used = new_association, new_depth
+    solution = _final_solve(_problem(ctx, segment, association, depth_used), solution)
     _, _, index, distance2, reason = _reassociate(ctx, segment, solution, association, depth_used)
     # A candidate the last scoring would take but the track does not use: taking it made the
     # track worse (``_regressed``) or the re-association ran out of iterations.
     kept = association[ctx.meas.frame[index] - int(segment.frame[0])] == index
     reason = np.where((reason == "") & ~kept, UNDONE, reason)
     return _SegmentResult(solution, association, depth_used, index, distance2, reason)
+
+
+def _final_solve(problem: SegmentProblem, solution: SegmentSolution) -> SegmentSolution:
+    """The track re-solved once its detections, hits and contacts are settled, with each flight
+    piece's spin lift a variable (``options.lift_sigma``) and the process noise of a flight
+    whose spin is modelled (``options.final_accel_psd``); the bounce schedule may still follow.
+
+    The settling passes keep the configured ``accel_psd``, which covers the spin as noise: the
+    gates and the basin a track converges to need the looser model (a lift variable there, or
+    the lower noise, let 20 seeds of sparse-depth runs fall into wrong basins: mean 7.39 →
+    7.61 cm).  The final solve starts at the settled track, where both are safe.
+    """
+    options = problem.options
+    if options.lift_sigma is None and options.final_accel_psd is None:
+        return solution
+    model = problem.model
+    if options.final_accel_psd is not None:
+        model = replace(model, accel_psd=options.final_accel_psd)
+    final = replace(problem, model=model, lift_sigma=options.lift_sigma)
+    kinds = np.where(solution.kinds == HIT, HIT, 0)
+    return solve_segment(final, solution.states, kinds, initial_planes=solution.planes)
 
 
 def _regressed(
@@ -1252,7 +1274,7 @@ def _smooth_segment_oracle(ctx: _Context, segment: FilteredSegment, oracle: Orac
     problem = _problem(ctx, segment, association, depth_used)
     # True bounces seed the schedule, which stays free to follow the contact (two contacts in
     # one frame interval are one interval here); true hits are fixed.
-    solution = solve_segment(problem, segment.state, kinds, initial_planes=planes)
+    solution = _final_solve(problem, solve_segment(problem, segment.state, kinds, initial_planes=planes))
     _, _, index, distance2, _ = _reassociate(ctx, segment, solution, association, depth_used)
     # The oracle's verdicts are the truth's: every row it was given is accepted.
     return _SegmentResult(

@@ -22,7 +22,13 @@ import numpy as np
 from factors.bounce import contact_time
 from factors.measurement import PinholeRig, pixel_depth_residual
 from factors.motion import BallisticModel
-from factors.residuals import bounce_residual, contact_gap_residual, hit_residual, motion_residual
+from factors.residuals import (
+    bounce_residual,
+    contact_gap_residual,
+    hit_residual,
+    lifted_motion_residual,
+    motion_residual,
+)
 from fmograph.smoother import banded
 from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise
 from fmograph.smoother.options import SmootherOptions
@@ -58,6 +64,9 @@ class SegmentProblem:
     """Cauchy scale (in σ) for iteratively reweighted measurements; None = plain Gaussian."""
     min_range: np.ndarray | None = None
     """(K,) nearest z-depth each state may have (NaN: no bound), from its detection's box size."""
+    lift_sigma: float | None = None
+    """Prior σ (1/s) of each flight piece's lift vector (:func:`flight_pieces`); None: no lift
+    variables.  The batch sets it for a track's final solve (``options.lift_sigma``)."""
 
 
 @dataclass
@@ -68,6 +77,8 @@ class SegmentSolution:
     surface: np.ndarray  # (P, 2) restitution, friction per plane
     drag: float
     chi2: float
+    lift: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """(K−1, 3) lift vector s (1/s) of each interval's flight piece (0 outside pieces)."""
     covariances: np.ndarray | None = None  # (K, 6, 6)
     surface_covariance: np.ndarray | None = None  # (P, 2, 2)
     iterations: int = 0
@@ -104,7 +115,10 @@ class _Linearised:
     bound_keys: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     bound_A: np.ndarray = field(default_factory=lambda: np.zeros((0, 1, 6)))
     bound_b: np.ndarray = field(default_factory=lambda: np.zeros((0, 1)))
-    normal_equations: tuple[banded.NormalEquations, dict[int, int], int | None] | None = None
+    pair_piece: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    """(N,) flight piece of each interval whose motion carries a lift variable, else −1."""
+    pair_A_lift: np.ndarray = field(default_factory=lambda: np.zeros((0, 6, 3)))  # (N, 6, 3)
+    normal_equations: tuple[banded.NormalEquations, _Layout] | None = None
     """The undamped normal equations at this point, kept for the damped retries of a rejected step."""
 
 
@@ -160,10 +174,15 @@ def linearise(
     planes: np.ndarray,
     surface: np.ndarray,
     drag: float,
+    lift: np.ndarray | None = None,
 ) -> _Linearised:
+    """Every factor's whitened blocks at ``states``; ``lift`` (K−1, 3) is each interval's lift
+    vector (one value per flight piece, :func:`flight_pieces`; None: zero)."""
     model = BallisticModel(problem.model.gravity, drag, problem.model.accel_psd, problem.model.max_step)
     K = states.shape[0]
     dt = np.diff(problem.t)
+    pieces = flight_pieces(kinds, problem.lift_sigma, problem.options.lift_min_intervals)
+    lift = np.zeros((K - 1, 3)) if lift is None else _piecewise(pieces, lift)
 
     # Measurements: pixel + depth, whitened by their σ; unused depth rows are zeroed.
     m_idx = problem.meas_state
@@ -204,13 +223,24 @@ def linearise(
 
     # Residuals and Jacobians of every family first, unwhitened, then one whitening of all rows
     # (hit rows keep W = I: their σ is applied here and their velocity rows stay zero).
-    motion = np.flatnonzero(kinds == MOTION)
+    motion = np.flatnonzero((kinds == MOTION) & (pieces < 0))
     if motion.size:
         res, J_i, J_j, J_k = motion_residual(model, states[motion], states[motion + 1], dt[motion])
         pair_A_i[motion] = J_i
         pair_A_j[motion] = J_j
         pair_A_drag[motion] = J_k
         pair_b[motion] = res
+    pair_A_lift = np.zeros((N, 6, 3))
+    lifted = np.flatnonzero(pieces >= 0)
+    if lifted.size:
+        res, J_i, J_j, J_k, J_s = lifted_motion_residual(
+            model, states[lifted], states[lifted + 1], dt[lifted], lift[lifted]
+        )
+        pair_A_i[lifted] = J_i
+        pair_A_j[lifted] = J_j
+        pair_A_drag[lifted] = J_k
+        pair_A_lift[lifted] = J_s
+        pair_b[lifted] = res
     bounce_planes = planes[kinds == BOUNCE]
     for plane in np.unique(bounce_planes) if bounce_planes.size else ():
         sel = np.flatnonzero((kinds == BOUNCE) & (planes == plane))
@@ -243,6 +273,7 @@ def linearise(
     pair_A_j = _whiten(whitening, pair_A_j)
     pair_A_surface = _whiten(whitening, pair_A_surface)
     pair_A_drag = _whiten(whitening, pair_A_drag)
+    pair_A_lift = _whiten(whitening, pair_A_lift)
     pair_b = -_whiten(whitening, pair_b)
     interval_chi2 = np.einsum("ni,ni->n", pair_b, pair_b)
     bound_keys, bound_A, bound_b = _volume_bounds(problem, states, box_weight)
@@ -258,6 +289,7 @@ def linearise(
         bound_A = np.concatenate([bound_A, gap_A])
         bound_b = np.concatenate([bound_b, gap_b])
     cost += _prior_cost(problem, states, surface, drag, planes, kinds)
+    cost += _lift_prior_cost(problem, pieces, lift)
     return _Linearised(
         unary_keys=m_idx,
         unary_A=J,
@@ -276,7 +308,59 @@ def linearise(
         bound_keys=bound_keys,
         bound_A=bound_A,
         bound_b=bound_b,
+        pair_piece=pieces,
+        pair_A_lift=pair_A_lift,
     )
+
+
+def flight_pieces(kinds: np.ndarray, lift_sigma: float | None, min_intervals: int) -> np.ndarray:
+    """(K−1,) index of the flight piece each motion interval belongs to, −1 for the rest.
+
+    A piece is a run of motion intervals between contacts and hits: the ball's spin, so its
+    lift, stays nearly constant there and changes at a contact.  Pieces of fewer than
+    ``min_intervals`` intervals (too short to tell a lift from the noise) and every interval
+    when ``lift_sigma`` is None get −1: no lift variable.
+    """
+    pieces = np.full(kinds.shape, -1)
+    if lift_sigma is None or kinds.size == 0:
+        return pieces
+    motion = kinds == MOTION
+    starts = np.flatnonzero(motion & ~np.concatenate([[False], motion[:-1]]))
+    ends = np.flatnonzero(motion & ~np.concatenate([motion[1:], [False]])) + 1
+    index = 0
+    for start, end in zip(starts, ends, strict=True):
+        if end - start >= min_intervals:
+            pieces[start:end] = index
+            index += 1
+    return pieces
+
+
+def piece_lifts(pieces: np.ndarray, lift: np.ndarray) -> np.ndarray:
+    """(pieces, 3): each piece's lift, the mean over its intervals (they agree within a solve;
+    after the bounce schedule changes a new piece starts from the mean of what it covers)."""
+    count = int(pieces.max()) + 1 if pieces.size else 0
+    out = np.zeros((count, 3))
+    if count:
+        inside = pieces >= 0
+        np.add.at(out, pieces[inside], lift[inside])
+        out /= np.bincount(pieces[inside], minlength=count)[:, None]
+    return out
+
+
+def _piecewise(pieces: np.ndarray, lift: np.ndarray) -> np.ndarray:
+    """(K−1, 3) lifts with every piece's intervals at the piece's value and 0 outside pieces."""
+    out = np.zeros((pieces.size, 3))
+    inside = pieces >= 0
+    if np.any(inside):
+        out[inside] = piece_lifts(pieces, lift)[pieces[inside]]
+    return out
+
+
+def _lift_prior_cost(problem: SegmentProblem, pieces: np.ndarray, lift: np.ndarray) -> float:
+    if not np.any(pieces >= 0):
+        return 0.0
+    values = piece_lifts(pieces, lift)
+    return float(np.sum((values / problem.lift_sigma) ** 2))
 
 
 CONTACT_SIGMA = 0.02
@@ -409,61 +493,110 @@ def _prior_cost(
 # ---------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """Columns of the shared variables: two per bounced plane, the drag, three per lift piece."""
+
+    surface_col: dict[int, int]
+    drag_col: int | None
+    lift_col: int
+    pieces: int
+    size: int
+
+
+def _layout(problem: SegmentProblem, lin: _Linearised, planes: np.ndarray, kinds: np.ndarray) -> _Layout:
+    used_planes = [int(p) for p in np.unique(planes[kinds == BOUNCE])]
+    surface_col = {p: 2 * i for i, p in enumerate(used_planes)}
+    drag_col = 2 * len(used_planes) if problem.options.estimate_drag else None
+    lift_col = 2 * len(used_planes) + (drag_col is not None)
+    pieces = int(lin.pair_piece.max()) + 1 if lin.pair_piece.size else 0
+    return _Layout(surface_col, drag_col, lift_col, pieces, lift_col + 3 * pieces)
+
+
+def _pair_extra_rows(lin: _Linearised, layout: _Layout) -> np.ndarray:
+    """(K−1, 6, E) every pair factor's columns on the shared variables."""
+    A_extra = np.zeros((lin.pair_b.shape[0], 6, layout.size))
+    for plane, col in layout.surface_col.items():
+        rows = np.flatnonzero(lin.pair_surface == plane)
+        A_extra[rows, :, col : col + 2] = lin.pair_A_surface[rows]
+    if layout.drag_col is not None:
+        A_extra[:, :, layout.drag_col] = lin.pair_A_drag
+    lifted = np.flatnonzero(lin.pair_piece >= 0)
+    first_column = layout.lift_col + 3 * lin.pair_piece[lifted]
+    for offset in range(3):
+        A_extra[lifted, :, first_column + offset] = lin.pair_A_lift[lifted, :, offset]
+    return A_extra
+
+
+def _extra_priors(
+    problem: SegmentProblem,
+    lin: _Linearised,
+    layout: _Layout,
+    surface: np.ndarray,
+    drag: float,
+    lift: np.ndarray,
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(columns, A, b) of the whitened priors on the shared variables."""
+    priors = []
+    if layout.surface_col:
+        mean, sigma = _surface_prior(problem)
+        for p, col in layout.surface_col.items():
+            priors.append((np.array([col, col + 1]), np.diag(1.0 / sigma), -(surface[p] - mean[p]) / sigma))
+    if layout.drag_col is not None:
+        k0, k_sigma = _drag_prior(problem)
+        priors.append(
+            (np.array([layout.drag_col]), np.array([[1.0 / k_sigma]]), np.array([-(drag - k0) / k_sigma]))
+        )
+    if layout.pieces:
+        sigma = problem.lift_sigma
+        for piece, value in enumerate(piece_lifts(lin.pair_piece, lift)):
+            columns = layout.lift_col + 3 * piece + np.arange(3)
+            priors.append((columns, np.eye(3) / sigma, -value / sigma))
+    return priors
+
+
 def _gaussian_graph(
     problem: SegmentProblem,
     lin: _Linearised,
     states: np.ndarray,
     surface: np.ndarray,
     drag: float,
+    lift: np.ndarray,
     planes: np.ndarray,
     kinds: np.ndarray,
     damping: float,
-) -> tuple[gtsam.GaussianFactorGraph, dict[int, int], int | None, int | None]:
+) -> tuple[gtsam.GaussianFactorGraph, _Layout, int | None]:
     """The whitened factors as a ``gtsam.GaussianFactorGraph``.
 
-    States are keys 0…K−1; the shared variables (two per bounced plane, then the drag) form
-    one vector variable under key K, so every factor has at most three keys.  Returns the
-    graph, the column of each plane's [restitution, friction], the drag's column, and the
-    shared key (None when there are no shared variables).
+    States are keys 0…K−1; the shared variables (``_Layout``) form one vector variable under
+    key K, so every factor has at most three keys.  Returns the graph, the layout of the shared
+    vector and its key (None when there are no shared variables).
     """
     K = states.shape[0]
     graph = gtsam.GaussianFactorGraph()
     unit = {dim: gtsam.noiseModel.Unit.Create(dim) for dim in range(1, 7)}
-    used_planes = [int(p) for p in np.unique(planes[kinds == BOUNCE])]
-    surface_col = {p: 2 * i for i, p in enumerate(used_planes)}
-    drag_col = 2 * len(used_planes) if problem.options.estimate_drag else None
-    n_extra = 2 * len(used_planes) + (drag_col is not None)
+    layout = _layout(problem, lin, planes, kinds)
+    n_extra = layout.size
     extra_key = K if n_extra else None
 
     for key, A, b, rows in zip(lin.unary_keys, lin.unary_A, lin.unary_b, lin.unary_rows, strict=True):
         graph.add(gtsam.JacobianFactor(int(key), A[:rows], b[:rows], unit[int(rows)]))
     for key, A, b in zip(lin.bound_keys, lin.bound_A, lin.bound_b, strict=True):
         graph.add(gtsam.JacobianFactor(int(key), A, b, unit[1]))
+    A_extra_all = _pair_extra_rows(lin, layout) if n_extra else None
     for i in range(K - 1):
         rows = int(lin.pair_rows[i])
-        plane = int(lin.pair_surface[i])
         A_i, A_j, b = lin.pair_A_i[i, :rows], lin.pair_A_j[i, :rows], lin.pair_b[i, :rows]
-        if extra_key is not None and (plane != NO_PLANE or (drag_col is not None and rows == 6)):
-            A_extra = np.zeros((rows, n_extra))
-            if plane != NO_PLANE:
-                A_extra[:, surface_col[plane] : surface_col[plane] + 2] = lin.pair_A_surface[i, :rows]
-            if drag_col is not None:
-                A_extra[:, drag_col] = lin.pair_A_drag[i, :rows]
-            graph.add(gtsam.JacobianFactor(i, A_i, i + 1, A_j, extra_key, A_extra, b, unit[rows]))
+        if A_extra_all is not None and np.any(A_extra_all[i, :rows] != 0.0):
+            graph.add(
+                gtsam.JacobianFactor(i, A_i, i + 1, A_j, extra_key, A_extra_all[i, :rows], b, unit[rows])
+            )
         else:
             graph.add(gtsam.JacobianFactor(i, A_i, i + 1, A_j, b, unit[rows]))
-
-    if used_planes:
-        mean, sigma = _surface_prior(problem)
-        for p, col in surface_col.items():
-            A = np.zeros((2, n_extra))
-            A[:, col : col + 2] = np.diag(1.0 / sigma)
-            graph.add(gtsam.JacobianFactor(extra_key, A, -(surface[p] - mean[p]) / sigma, unit[2]))
-    if drag_col is not None:
-        k0, k_sigma = _drag_prior(problem)
-        A = np.zeros((1, n_extra))
-        A[0, drag_col] = 1.0 / k_sigma
-        graph.add(gtsam.JacobianFactor(extra_key, A, np.array([-(drag - k0) / k_sigma]), unit[1]))
+    for columns, A_prior, b_prior in _extra_priors(problem, lin, layout, surface, drag, lift):
+        A = np.zeros((A_prior.shape[0], n_extra))
+        A[:, columns] = A_prior
+        graph.add(gtsam.JacobianFactor(extra_key, A, b_prior, gtsam.noiseModel.Unit.Create(A.shape[0])))
     if problem.first_state_prior is not None:
         mean, cov = problem.first_state_prior
         Wp = _whiten_cholesky(cov[None])[0]
@@ -481,7 +614,7 @@ def _gaussian_graph(
                     gtsam.noiseModel.Unit.Create(n_extra),
                 )
             )
-    return graph, surface_col, drag_col, extra_key
+    return graph, layout, extra_key
 
 
 def _normal_equations(
@@ -490,16 +623,14 @@ def _normal_equations(
     states: np.ndarray,
     surface: np.ndarray,
     drag: float,
+    lift: np.ndarray,
     planes: np.ndarray,
     kinds: np.ndarray,
     damping: float,
-) -> tuple[banded.NormalEquations, dict[int, int], int | None]:
+) -> tuple[banded.NormalEquations, _Layout]:
     """The same whitened factors as ``_gaussian_graph``, summed into banded normal equations."""
     K = states.shape[0]
-    used_planes = [int(p) for p in np.unique(planes[kinds == BOUNCE])]
-    surface_col = {p: 2 * i for i, p in enumerate(used_planes)}
-    drag_col = 2 * len(used_planes) if problem.options.estimate_drag else None
-    n_extra = 2 * len(used_planes) + (drag_col is not None)
+    layout = _layout(problem, lin, planes, kinds)
     unary = [
         (lin.unary_keys, lin.unary_A, lin.unary_b),  # unused depth rows are zero
         (lin.bound_keys, lin.bound_A, lin.bound_b),
@@ -510,31 +641,37 @@ def _normal_equations(
         unary.append((np.array([0]), Wp[None], (-Wp @ (states[0] - mean))[None]))
     pairs = (lin.pair_i, lin.pair_A_i, lin.pair_A_j, lin.pair_b)  # hit rows 3..5 are zero
     pair_extra = []
-    if n_extra:
-        # One block of shared columns per pair factor, so that the surface–drag cross terms of
-        # a bounce factor land in the corner too.
-        A_extra = np.zeros((K - 1, 6, n_extra))
-        for plane, col in surface_col.items():
-            rows = np.flatnonzero(lin.pair_surface == plane)
-            A_extra[rows, :, col : col + 2] = lin.pair_A_surface[rows]
-        if drag_col is not None:
-            A_extra[:, :, drag_col] = lin.pair_A_drag
-        rows = np.flatnonzero(np.any(A_extra != 0.0, axis=(1, 2)))
-        pair_extra.append((rows, np.arange(n_extra), A_extra[rows]))
-    extra_priors = []
-    if used_planes:
-        mean, sigma = _surface_prior(problem)
-        for p, col in surface_col.items():
-            extra_priors.append(
-                (np.array([col, col + 1]), np.diag(1.0 / sigma), -(surface[p] - mean[p]) / sigma)
-            )
-    if drag_col is not None:
-        k0, k_sigma = _drag_prior(problem)
-        extra_priors.append(
-            (np.array([drag_col]), np.array([[1.0 / k_sigma]]), np.array([-(drag - k0) / k_sigma]))
-        )
-    eq = banded.assemble(K, n_extra, unary, pairs, pair_extra, extra_priors, damping=max(damping, 0.0))
-    return eq, surface_col, drag_col
+    if layout.size:
+        # One block of shared columns per pair factor, so that the cross terms of its shared
+        # variables (a bounce's surface and the drag, a piece's lift and the drag) land in the
+        # corner too; a piece's factors only touch its own lift columns.
+        A_extra = _pair_extra_rows(lin, layout)
+        base = np.arange(layout.lift_col)
+        outside = np.flatnonzero((lin.pair_piece < 0) & np.any(A_extra[:, :, base] != 0.0, axis=(1, 2)))
+        pair_extra.append((outside, base, A_extra[outside][:, :, base]))
+        for piece in range(layout.pieces):
+            rows = np.flatnonzero(lin.pair_piece == piece)
+            drag_column = base[-1:] if layout.drag_col is not None else base[:0]
+            columns = np.concatenate([drag_column, layout.lift_col + 3 * piece + np.arange(3)])
+            pair_extra.append((rows, columns, A_extra[rows][:, :, columns]))
+    extra_priors = _extra_priors(problem, lin, layout, surface, drag, lift)
+    eq = banded.assemble(K, layout.size, unary, pairs, pair_extra, extra_priors, damping=max(damping, 0.0))
+    return eq, layout
+
+
+@dataclass(frozen=True)
+class _Step:
+    states: np.ndarray  # (K, 6)
+    surface: dict[int, np.ndarray]  # plane → [Δe, Δμ]
+    drag: float
+    lift: np.ndarray  # (pieces, 3)
+
+
+def _split_extra(layout: _Layout, extra_step: np.ndarray) -> tuple[dict[int, np.ndarray], float, np.ndarray]:
+    surface_step = {plane: extra_step[col : col + 2] for plane, col in layout.surface_col.items()}
+    drag_step = float(extra_step[layout.drag_col]) if layout.drag_col is not None else 0.0
+    lift_step = extra_step[layout.lift_col : layout.size].reshape(layout.pieces, 3)
+    return surface_step, drag_step, lift_step
 
 
 def _solve_step(
@@ -543,33 +680,32 @@ def _solve_step(
     states: np.ndarray,
     surface: np.ndarray,
     drag: float,
+    lift: np.ndarray,
     planes: np.ndarray,
     kinds: np.ndarray,
     damping: float,
-) -> tuple[np.ndarray, dict[int, np.ndarray], float]:
-    """One (damped) Gauss–Newton step: state steps, surface steps per plane, drag step."""
+) -> _Step:
+    """One (damped) Gauss–Newton step of the states and the shared variables."""
     K = states.shape[0]
     if problem.options.linear_solver == "gtsam":
-        graph, surface_col, drag_col, extra_key = _gaussian_graph(
-            problem, lin, states, surface, drag, planes, kinds, damping
+        graph, layout, extra_key = _gaussian_graph(
+            problem, lin, states, surface, drag, lift, planes, kinds, damping
         )
         delta = graph.optimize(_chain_ordering(K, int(extra_key is not None)))
         step = np.array([delta.at(k) for k in range(K)])
         extra_step = delta.at(extra_key) if extra_key is not None else np.zeros(0)
-        surface_step = {plane: extra_step[col : col + 2] for plane, col in surface_col.items()}
-        drag_step = float(extra_step[drag_col]) if drag_col is not None else 0.0
-        return step, surface_step, drag_step
+        return _Step(step, *_split_extra(layout, extra_step))
     if lin.normal_equations is None:
-        lin.normal_equations = _normal_equations(problem, lin, states, surface, drag, planes, kinds, 0.0)
-    undamped, surface_col, drag_col = lin.normal_equations
+        lin.normal_equations = _normal_equations(
+            problem, lin, states, surface, drag, lift, planes, kinds, 0.0
+        )
+    undamped, layout = lin.normal_equations
     eq = banded.with_damping(undamped, damping)
     try:
         step, extra_step, _ = banded.solve(eq)
     except np.linalg.LinAlgError as error:
         raise RuntimeError("indeterminate linear system") from error
-    surface_step = {plane: extra_step[col : col + 2] for plane, col in surface_col.items()}
-    drag_step = float(extra_step[drag_col]) if drag_col is not None else 0.0
-    return step, surface_step, drag_step
+    return _Step(step, *_split_extra(layout, extra_step))
 
 
 def _chain_ordering(K: int, extra: int) -> gtsam.Ordering:
@@ -689,6 +825,7 @@ def solve_segment(
     surface = np.column_stack([problem.surfaces.restitution, problem.surfaces.friction]).reshape(-1, 2)
     surface = surface.astype(float, copy=True)
     drag = float(problem.model.drag)
+    lift = np.zeros((K - 1, 3))
     if reschedule:
         kinds_now, planes = schedule_bounces(
             problem.model,
@@ -702,14 +839,14 @@ def solve_segment(
     else:
         kinds_now = base_kinds
         planes = np.full(K - 1, NO_PLANE) if initial_planes is None else np.array(initial_planes, copy=True)
-    lin = linearise(problem, states, kinds_now, planes, surface, drag)
+    lin = linearise(problem, states, kinds_now, planes, surface, drag, lift)
     if reschedule and initial_planes is not None and not np.array_equal(planes, initial_planes):
         # States solved under a schedule may sit where the rule would no longer place a contact
         # (the rule reads the path from each state; the solve froze it after a few iterations):
         # start from whichever schedule explains them better.
         given_planes = np.where(base_kinds == HIT, NO_PLANE, initial_planes)
         given_kinds = np.where(base_kinds == HIT, HIT, np.where(given_planes != NO_PLANE, BOUNCE, MOTION))
-        given = linearise(problem, states, given_kinds, given_planes, surface, drag)
+        given = linearise(problem, states, given_kinds, given_planes, surface, drag, lift)
         if given.cost < lin.cost:
             kinds_now, planes, lin = given_kinds, given_planes, given
     damping = INITIAL_DAMPING * _mean_information(lin, K)
@@ -718,12 +855,10 @@ def solve_segment(
     rejections = 0
     # Schedule changes are accepted even when they raise the cost (to leave a wrong contact), so
     # the iterate kept at the end is the cheapest one seen, not merely the last.
-    best = (states, surface, drag, kinds_now, planes, lin)
+    best = (states, surface, drag, lift, kinds_now, planes, lin)
     for iteration in range(1, options.max_iterations + 1):
         try:
-            step, surface_step, drag_step = _solve_step(
-                problem, lin, states, surface, drag, planes, kinds_now, damping
-            )
+            step = _solve_step(problem, lin, states, surface, drag, lift, planes, kinds_now, damping)
         except RuntimeError:
             # GTSAM's IndeterminateSystemException: too little damping for a poorly observed
             # state (a pixel-only start); more damping is the standard LM answer.
@@ -734,22 +869,22 @@ def solve_segment(
         # A linearisation far from its validity (a contact switching, a pixel-only range): a
         # Gauss–Newton step of tens of metres lands in another basin.  Shorten it (a re-solve
         # with more damping costs little next to a linearisation).
-        while step.size and np.max(np.abs(step[:, :3])) > MAX_POSITION_STEP and damping < 1e8:
+        while step.states.size and np.max(np.abs(step.states[:, :3])) > MAX_POSITION_STEP and damping < 1e8:
             damping *= 10.0
             try:
-                step, surface_step, drag_step = _solve_step(
-                    problem, lin, states, surface, drag, planes, kinds_now, damping
-                )
+                step = _solve_step(problem, lin, states, surface, drag, lift, planes, kinds_now, damping)
             except RuntimeError:
                 break
-        new_states = states + step
+        new_states = states + step.states
         new_surface = surface.copy()
-        for plane, plane_step in surface_step.items():
+        for plane, plane_step in step.surface.items():
             new_surface[plane] += plane_step
         new_surface[:, 0] = np.clip(new_surface[:, 0], 0.05, 1.0)
         new_surface[:, 1] = np.clip(new_surface[:, 1], 0.0, 0.95)
-        new_drag = drag + drag_step
-        new_drag = max(new_drag, 0.0)
+        new_drag = max(drag + step.drag, 0.0)
+        new_lift = lift.copy()
+        inside = lin.pair_piece >= 0
+        new_lift[inside] += step.lift[lin.pair_piece[inside]]
         new_kinds, new_planes = kinds_now, planes
         if reschedule and iteration <= 6:
             new_kinds, new_planes = schedule_bounces(
@@ -761,22 +896,22 @@ def solve_segment(
                 planes,
                 keep_initial_planes,
             )
-        new_lin = linearise(problem, new_states, new_kinds, new_planes, new_surface, new_drag)
+        new_lin = linearise(problem, new_states, new_kinds, new_planes, new_surface, new_drag, new_lift)
         schedule_changed = not (np.array_equal(new_kinds, kinds_now) and np.array_equal(new_planes, planes))
         if schedule_changed and new_lin.cost > SCHEDULE_COST_GROWTH * lin.cost:
             # The new schedule does not fit this step yet: take the step under the old one.
             new_kinds, new_planes, schedule_changed = kinds_now, planes, False
-            new_lin = linearise(problem, new_states, new_kinds, new_planes, new_surface, new_drag)
+            new_lin = linearise(problem, new_states, new_kinds, new_planes, new_surface, new_drag, new_lift)
         if _TRACE:
             print(
                 f"it {iteration} K {K} cost {lin.cost:.4f} -> {new_lin.cost:.4f} damping {damping:.1e} "
-                f"changed {schedule_changed} step {np.max(np.abs(step)):.2e}"
+                f"changed {schedule_changed} step {np.max(np.abs(step.states)):.2e}"
             )
         # A changed bounce schedule changes the cost function itself, so a higher cost may still
         # be progress (the fallback above has already refused a multiple of it).
         if new_lin.cost <= lin.cost or schedule_changed:
             relative = (lin.cost - new_lin.cost) / max(lin.cost, 1e-12)
-            step_size = float(np.max(np.abs(step))) if step.size else 0.0
+            step_size = float(np.max(np.abs(step.states))) if step.states.size else 0.0
             states, surface, drag, kinds_now, planes, lin = (
                 new_states,
                 new_surface,
@@ -785,10 +920,11 @@ def solve_segment(
                 new_planes,
                 new_lin,
             )
+            lift = _piecewise(new_lin.pair_piece, new_lift)
             damping = max(damping / 10.0, 1e-6)
             rejections = 0
             if lin.cost < best[-1].cost:
-                best = (states, surface, drag, kinds_now, planes, lin)
+                best = (states, surface, drag, lift, kinds_now, planes, lin)
             if not schedule_changed and (relative < options.convergence_tolerance or step_size < 1e-7):
                 converged = True
                 break
@@ -806,7 +942,7 @@ def solve_segment(
             if damping > 1e8:
                 break
     if best[-1].cost < lin.cost:
-        states, surface, drag, kinds_now, planes, lin = best
+        states, surface, drag, lift, kinds_now, planes, lin = best
         converged = False
     solution = SegmentSolution(
         states=states,
@@ -815,6 +951,7 @@ def solve_segment(
         surface=surface,
         drag=drag,
         chi2=lin.cost,
+        lift=lift,
         iterations=iteration,
         converged=converged,
         motion_chi2=lin.interval_chi2,
@@ -832,12 +969,13 @@ def _attach_covariances(problem: SegmentProblem, solution: SegmentSolution, lin:
     for regulariser in (1e-6, 1e-4, 1e-2, 1.0):
         try:
             if problem.options.linear_solver == "gtsam":
-                graph, surface_col, _, extra_key = _gaussian_graph(
+                graph, layout, extra_key = _gaussian_graph(
                     problem,
                     lin,
                     solution.states,
                     solution.surface,
                     solution.drag,
+                    solution.lift,
                     solution.planes,
                     solution.kinds,
                     regulariser,
@@ -845,24 +983,22 @@ def _attach_covariances(problem: SegmentProblem, solution: SegmentSolution, lin:
                 bayes_tree = graph.eliminateMultifrontal(_chain_ordering(K, int(extra_key is not None)))
                 covariances = np.array([bayes_tree.marginalCovariance(key) for key in range(K)])
                 extra_cov = bayes_tree.marginalCovariance(extra_key) if extra_key is not None else None
-                surface_cov = {
-                    plane: extra_cov[col : col + 2, col : col + 2] for plane, col in surface_col.items()
-                }
             else:
-                eq, surface_col, _ = _normal_equations(
+                eq, layout = _normal_equations(
                     problem,
                     lin,
                     solution.states,
                     solution.surface,
                     solution.drag,
+                    solution.lift,
                     solution.planes,
                     solution.kinds,
                     regulariser,
                 )
                 covariances, extra_cov = banded.marginal_covariances(eq)
-                surface_cov = {
-                    plane: extra_cov[col : col + 2, col : col + 2] for plane, col in surface_col.items()
-                }
+            surface_cov = {
+                plane: extra_cov[col : col + 2, col : col + 2] for plane, col in layout.surface_col.items()
+            }
             break
         except (RuntimeError, np.linalg.LinAlgError):
             # Nearly unobservable state (GTSAM's IndeterminateSystemException): regularise more.

@@ -46,6 +46,16 @@ class SmootherOptions:
     """White-acceleration spectral density (m²/s³): spin (Magnus) and drag-coefficient errors."""
     estimate_drag: bool = False
     """Estimate the drag coefficient as a graph variable (needs long, fast flights)."""
+    lift_sigma: float | None = 0.2
+    """Batch only: prior σ (1/s) of each flight piece's spin lift s = c_M·ω in the final solve
+    of a track, the Magnus acceleration being s × v (:mod:`factors.magnus`).  0.2 1/s is a
+    lift of 6 m/s² at 30 m/s, a hard-spun ball; None: no lift variables."""
+    lift_min_intervals: int = 8
+    """Flight pieces shorter than this many intervals get no lift variable."""
+    final_accel_psd: float | None = 2.0
+    """Batch only: ``accel_psd`` of a track's final solve (``batch._final_solve``), with the spin
+    lift modelled, so the white acceleration is left with drag and spin-decay errors; None:
+    ``accel_psd``."""
     bounce_velocity_sigma: float = 0.05
     """Extra velocity σ (m/s) at a bounce: spin, deformation, surface unevenness."""
     bounce_velocity_sigma_relative: float = 0.03
