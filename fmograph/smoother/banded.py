@@ -201,10 +201,31 @@ def solve(eq: NormalEquations) -> tuple[np.ndarray, np.ndarray, np.ndarray | Non
     B = eq.border.reshape(K * STATE, n_extra)
     solved = _band_solve(factor, np.column_stack([g, B]))
     x_g, X = solved[:, 0], solved[:, 1:]
-    schur = eq.corner - B.T @ X
+    schur = eq.corner - _border_times(B, X)
     delta_extra = cho_solve(cho_factor(schur), eq.gradient_extra - B.T @ x_g)
     delta = x_g - X @ delta_extra
     return delta.reshape(K, STATE), delta_extra, factor
+
+
+def _border_times(B: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Bᵀ X for a border B (6K, E) whose columns are non-zero on one run of rows each.
+
+    A flight piece's lift touches only that piece's states, so most of each column is zero;
+    the product is summed over each column's non-zero run instead of over all 6K rows.
+    """
+    nonzero = B != 0.0
+    touched = np.flatnonzero(np.any(nonzero, axis=0))
+    out = np.zeros((B.shape[1], X.shape[1]))
+    if touched.size == 0:
+        return out
+    first = np.argmax(nonzero[:, touched], axis=0)
+    last = B.shape[0] - np.argmax(nonzero[::-1, touched], axis=0)
+    if np.all(last - first > 0.5 * B.shape[0]):
+        out[touched] = B[:, touched].T @ X  # dense columns (surfaces, the drag): one product
+        return out
+    for column, start, stop in zip(touched, first, last, strict=True):
+        out[column] = B[start:stop, column] @ X[start:stop]
+    return out
 
 
 def marginal_covariances(eq: NormalEquations) -> tuple[np.ndarray, np.ndarray]:
@@ -237,7 +258,7 @@ def marginal_covariances(eq: NormalEquations) -> tuple[np.ndarray, np.ndarray]:
     # With a border: Σ_states = A⁻¹ + X S⁻¹ Xᵀ, Σ_extra = S⁻¹, X = A⁻¹ B.
     B = eq.border.reshape(K * STATE, n_extra)
     X = _band_solve(factor, B)
-    schur_inv = np.linalg.inv(eq.corner - B.T @ X)
+    schur_inv = np.linalg.inv(eq.corner - _border_times(B, X))
     Xb = X.reshape(K, STATE, n_extra)
-    cov = cov + np.einsum("kie,ef,kjf->kij", Xb, schur_inv, Xb)
+    cov = cov + (Xb @ schur_inv) @ np.swapaxes(Xb, 1, 2)
     return 0.5 * (cov + np.swapaxes(cov, 1, 2)), schur_inv
