@@ -492,9 +492,10 @@ def _final_solve(problem: SegmentProblem, solution: SegmentSolution) -> SegmentS
     whose spin is modelled (``options.final_accel_psd``); the bounce schedule may still follow.
 
     The settling passes keep the configured ``accel_psd``, which covers the spin as noise: the
-    gates and the basin a track converges to need the looser model (a lift variable there, or
-    the lower noise, let 20 seeds of sparse-depth runs fall into wrong basins: mean 7.39 →
-    7.61 cm).  The final solve starts at the settled track, where both are safe.
+    gates and the basin a track converges to need the looser model (with the lift in every pass,
+    20 seeds of sparse-depth runs fell into wrong basins more often, mean 7.39 → 7.61 cm; with the
+    lower noise in every pass, 4 of 120 default runs went above 20 cm).  The final solve starts
+    at the settled track, where both are safe.
     """
     options = problem.options
     if options.lift_sigma is None and options.final_accel_psd is None:
