@@ -399,3 +399,29 @@ def test_a_spun_flight_gets_its_lift_and_a_closer_track() -> None:
     assert estimated[2] == pytest.approx(0.3, rel=0.3)
     assert abs(estimated[1]) < 0.1
     assert errors[0.5] < 0.9 * errors[None]  # 2.5 against 2.8 cm
+
+
+@pytest.mark.parametrize("max_pieces, lifted", [(100, True), (1, False)])
+def test_the_final_solve_lifts_each_flight_piece_up_to_a_cap(max_pieces: int, lifted: bool) -> None:
+    """The batch's final solve gives each flight piece (here two, either side of a hit) its own
+    lift, and none when a track has more pieces than ``lift_max_pieces``."""
+    from fmograph.smoother.batch import _final_solve
+
+    model = BallisticModel(GRAVITY, drag=0.019, accel_psd=4.0)
+    dt = 1.0 / 60.0
+    t = dt * np.arange(45)
+    truth = _spun_flight(model, np.array([-3.0, -0.5, 4.0, 15.0, -4.0, 1.0]), 45, dt, np.array([0, 0, 0.3]))
+    kinds = np.full(44, MOTION)
+    kinds[22] = HIT
+    options = SmootherOptions(lift_max_pieces=max_pieces)
+    problem = _problem(truth, t, model, NO_SURFACES, np.random.default_rng(0), options=options)
+    settled = solve_segment(problem, truth, kinds)
+    assert np.all(settled.lift == 0.0)  # the settling passes carry no lift
+    final = _final_solve(problem, settled)
+    assert final.kinds[22] == HIT
+    if lifted:
+        before, after = final.lift[:22], final.lift[23:]
+        assert np.all(before == before[0]) and np.all(after == after[0])
+        assert before[0, 2] > 0.1 and after[0, 2] > 0.1
+    else:
+        assert np.all(final.lift == 0.0)

@@ -22,7 +22,7 @@ from fmograph.smoother.filter import (
 )
 from fmograph.smoother.forecast import forecast_states
 from fmograph.smoother.gating import NO_BACKGROUND_DEPTH, bleed_more_likely, candidate_innovations
-from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, solve_segment
+from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, flight_pieces, solve_segment
 from fmograph.smoother.launch import LAUNCH_STATES, fitted_state, launch_velocity
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.reverse import FLIP, reverse_filter, time_reversed
@@ -503,7 +503,11 @@ def _final_solve(problem: SegmentProblem, solution: SegmentSolution) -> SegmentS
     model = problem.model
     if options.final_accel_psd is not None:
         model = replace(model, accel_psd=options.final_accel_psd)
-    final = replace(problem, model=model, lift_sigma=options.lift_sigma)
+    lift_sigma = options.lift_sigma
+    pieces = flight_pieces(solution.kinds, lift_sigma, options.lift_min_intervals)
+    if pieces.size and int(pieces.max()) + 1 > options.lift_max_pieces:
+        lift_sigma = None  # the lifts are dense border columns: O(K·pieces) memory
+    final = replace(problem, model=model, lift_sigma=lift_sigma)
     kinds = np.where(solution.kinds == HIT, HIT, 0)
     return solve_segment(final, solution.states, kinds, initial_planes=solution.planes)
 

@@ -52,6 +52,10 @@ class SmootherOptions:
     lift of 6 m/s² at 30 m/s, a hard-spun ball; None: no lift variables."""
     lift_min_intervals: int = 8
     """Flight pieces shorter than this many intervals get no lift variable."""
+    lift_max_pieces: int = 100
+    """A track with more flight pieces than this is finally solved without lifts (they are dense
+    columns of the banded system's border: memory O(frames × pieces), time O(frames × pieces²));
+    a 30 s rally has about 50."""
     final_accel_psd: float | None = 2.0
     """Batch only: ``accel_psd`` of a track's final solve (``batch._final_solve``), with the spin
     lift modelled, so the white acceleration is left with drag and spin-decay errors; None:
