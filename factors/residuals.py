@@ -35,15 +35,9 @@ def lifted_motion_residual(
     start, single = _pair(x_i, x_j)
     end = np.asarray(x_j, dtype=np.float64).reshape(start.shape)
     lift_rows = np.asarray(lift, dtype=np.float64).reshape(start.shape[0], 3)
-    predicted, d_start, d_drag = model.propagate_with_jacobians(start, dt)
+    residual, d_start, d_end, d_drag = motion_residual(model, start, end, dt)
     increment, d_inc_start, d_inc_end, d_inc_lift = magnus_increment(start, end, dt, lift_rows)
-    outputs = (
-        end - predicted - increment,
-        -d_start - d_inc_start,
-        _identities(start.shape[0]) - d_inc_end,
-        -d_drag,
-        -d_inc_lift,
-    )
+    outputs = (residual - increment, d_start - d_inc_start, d_end - d_inc_end, d_drag, -d_inc_lift)
     return _squeeze(outputs, single)
 
 

@@ -119,10 +119,12 @@ def assemble(
         i = first[rows]
         cross_i = np.swapaxes(A_i[rows], 1, 2) @ A_e
         cross_j = np.swapaxes(A_j[rows], 1, 2) @ A_e
-        block = np.zeros((K, STATE, columns.size))
-        _scatter_add(block, i, cross_i)
-        _scatter_add(block, i + 1, cross_j)
-        border[:, :, columns] += block
+        # Only the states these factors touch (a flight piece's lift: that piece's run).
+        low, high = int(i.min()), int(i.max()) + 2
+        block = np.zeros((high - low, STATE, columns.size))
+        _scatter_add(block, i - low, cross_i)
+        _scatter_add(block, i + 1 - low, cross_j)
+        border[low:high, :, columns] += block
         corner[np.ix_(columns, columns)] += np.einsum("nrc,nrd->cd", A_e, A_e)
         gradient_extra[columns] += np.einsum("nrc,nr->c", A_e, b[rows])
     for columns, A, b_prior in extra_priors:

@@ -20,15 +20,10 @@ import gtsam
 import numpy as np
 
 from factors.bounce import contact_time
+from factors.magnus import magnus_increment
 from factors.measurement import PinholeRig, pixel_depth_residual
 from factors.motion import BallisticModel
-from factors.residuals import (
-    bounce_residual,
-    contact_gap_residual,
-    hit_residual,
-    lifted_motion_residual,
-    motion_residual,
-)
+from factors.residuals import bounce_residual, contact_gap_residual, hit_residual, motion_residual
 from fmograph.smoother import banded
 from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise
 from fmograph.smoother.options import SmootherOptions
@@ -223,24 +218,25 @@ def linearise(
 
     # Residuals and Jacobians of every family first, unwhitened, then one whitening of all rows
     # (hit rows keep W = I: their σ is applied here and their velocity rows stay zero).
-    motion = np.flatnonzero((kinds == MOTION) & (pieces < 0))
+    motion = np.flatnonzero(kinds == MOTION)
     if motion.size:
         res, J_i, J_j, J_k = motion_residual(model, states[motion], states[motion + 1], dt[motion])
         pair_A_i[motion] = J_i
         pair_A_j[motion] = J_j
         pair_A_drag[motion] = J_k
         pair_b[motion] = res
+    # A piece's motion intervals are lifted motion (residuals.lifted_motion_residual): the same
+    # residual minus the lift's increment.
     pair_A_lift = np.zeros((N, 6, 3))
     lifted = np.flatnonzero(pieces >= 0)
     if lifted.size:
-        res, J_i, J_j, J_k, J_s = lifted_motion_residual(
-            model, states[lifted], states[lifted + 1], dt[lifted], lift[lifted]
+        increment, d_start, d_end, d_lift = magnus_increment(
+            states[lifted], states[lifted + 1], dt[lifted], lift[lifted]
         )
-        pair_A_i[lifted] = J_i
-        pair_A_j[lifted] = J_j
-        pair_A_drag[lifted] = J_k
-        pair_A_lift[lifted] = J_s
-        pair_b[lifted] = res
+        pair_b[lifted] -= increment
+        pair_A_i[lifted] -= d_start
+        pair_A_j[lifted] -= d_end
+        pair_A_lift[lifted] = -d_lift
     bounce_planes = planes[kinds == BOUNCE]
     for plane in np.unique(bounce_planes) if bounce_planes.size else ():
         sel = np.flatnonzero((kinds == BOUNCE) & (planes == plane))
@@ -513,14 +509,17 @@ def _layout(problem: SegmentProblem, lin: _Linearised, planes: np.ndarray, kinds
     return _Layout(surface_col, drag_col, lift_col, pieces, lift_col + 3 * pieces)
 
 
-def _pair_extra_rows(lin: _Linearised, layout: _Layout) -> np.ndarray:
-    """(K−1, 6, E) every pair factor's columns on the shared variables."""
-    A_extra = np.zeros((lin.pair_b.shape[0], 6, layout.size))
+def _pair_extra_rows(lin: _Linearised, layout: _Layout, *, with_lift: bool = True) -> np.ndarray:
+    """(K−1, 6, E) every pair factor's columns on the shared variables; without the lifts, only
+    the first ``layout.lift_col`` columns (the surfaces and the drag)."""
+    A_extra = np.zeros((lin.pair_b.shape[0], 6, layout.size if with_lift else layout.lift_col))
     for plane, col in layout.surface_col.items():
         rows = np.flatnonzero(lin.pair_surface == plane)
         A_extra[rows, :, col : col + 2] = lin.pair_A_surface[rows]
     if layout.drag_col is not None:
         A_extra[:, :, layout.drag_col] = lin.pair_A_drag
+    if not with_lift:
+        return A_extra
     lifted = np.flatnonzero(lin.pair_piece >= 0)
     first_column = layout.lift_col + 3 * lin.pair_piece[lifted]
     for offset in range(3):
@@ -645,15 +644,18 @@ def _normal_equations(
         # One block of shared columns per pair factor, so that the cross terms of its shared
         # variables (a bounce's surface and the drag, a piece's lift and the drag) land in the
         # corner too; a piece's factors only touch its own lift columns.
-        A_extra = _pair_extra_rows(lin, layout)
-        base = np.arange(layout.lift_col)
-        outside = np.flatnonzero((lin.pair_piece < 0) & np.any(A_extra[:, :, base] != 0.0, axis=(1, 2)))
-        pair_extra.append((outside, base, A_extra[outside][:, :, base]))
+        # The pieces' blocks are built on their own rows, not cut from a (K−1, 6, E) array.
+        A_base = _pair_extra_rows(lin, layout, with_lift=False)
+        outside = np.flatnonzero((lin.pair_piece < 0) & np.any(A_base != 0.0, axis=(1, 2)))
+        pair_extra.append((outside, np.arange(layout.lift_col), A_base[outside]))
         for piece in range(layout.pieces):
             rows = np.flatnonzero(lin.pair_piece == piece)
-            drag_column = base[-1:] if layout.drag_col is not None else base[:0]
-            columns = np.concatenate([drag_column, layout.lift_col + 3 * piece + np.arange(3)])
-            pair_extra.append((rows, columns, A_extra[rows][:, :, columns]))
+            columns = layout.lift_col + 3 * piece + np.arange(3)
+            A_piece = lin.pair_A_lift[rows]
+            if layout.drag_col is not None:
+                columns = np.concatenate([[layout.drag_col], columns])
+                A_piece = np.concatenate([lin.pair_A_drag[rows][:, :, None], A_piece], axis=2)
+            pair_extra.append((rows, columns, A_piece))
     extra_priors = _extra_priors(problem, lin, layout, surface, drag, lift)
     eq = banded.assemble(K, layout.size, unary, pairs, pair_extra, extra_priors, damping=max(damping, 0.0))
     return eq, layout
