@@ -12,6 +12,7 @@ from factors.measurement import pixel_depth_residual
 from fmograph.camera import centre_depth_from_surface, unproject
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Scene, Track
 from fmograph.smoother.contacts import CONTACT_HALF_WINDOW, ContactHypothesis, contact_hypotheses
+from fmograph.smoother.continuation import attach_unranged_heads
 from fmograph.smoother.filter import (
     NO_PLANE,
     TAKEOVER_CONFIDENCE_RATIO,
@@ -99,13 +100,24 @@ def smooth_batch(
     model = ballistic_model(scene, options)
     rig = pinhole_rig(scene)
     segments = run_filter(meas, model, rig, ctx.surfaces, options, scene.camera.fps)
-    segments = join_segments(
-        likely_tracks(segments, meas.conf),
-        options.max_join_gap * scene.camera.fps,
-        lambda x, P, dt: predict(model, ctx.surfaces, x, P, dt, options),
-        ctx.surfaces.planes,
-    )
+    max_gap_frames = options.max_join_gap * scene.camera.fps
+
+    def joined(segments: list[FilteredSegment]) -> list[FilteredSegment]:
+        return join_segments(
+            segments,
+            max_gap_frames,
+            lambda x, P, dt: predict(model, ctx.surfaces, x, P, dt, options),
+            ctx.surfaces.planes,
+        )
+
+    segments = joined(likely_tracks(segments, meas.conf))
+    # A depthless track that the next one continues, once their overlap is trimmed, is joined to
+    # it on that track's flight (:mod:`continuation`).  Started from the propagated flight where
+    # join_segments joins (a gap, no overlap), the head did worse: there a hit often lies between.
     segments = one_ball_per_frame(segments, meas.conf)
+    segments = attach_unranged_heads(
+        segments, meas, rig, model, ctx.surfaces, options, max_gap_frames, join=joined
+    )
 
     n_rows = len(detections)
     accepted = np.zeros(n_rows, dtype=bool)
