@@ -58,10 +58,15 @@ _REACH_STABILITY = 0.1
 
 @dataclass(frozen=True)
 class ContactPlane:
-    """Where the ball centre touches a surface: ``normal·p == offset`` (offset includes the radius)."""
+    """Where the ball centre touches a surface: ``normal·p == offset`` (offset includes the radius).
+
+    ``extent``: None for a surface without edges, else a (2, 3) box ``[lower, upper]`` the centre
+    lies in at a contact (a table): :func:`contact_time` finds no contact outside it.
+    """
 
     normal: np.ndarray  # (3,) unit, into the playing volume
     offset: float
+    extent: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         normal = np.array(self.normal, dtype=np.float64)
@@ -72,6 +77,12 @@ class ContactPlane:
         normal.setflags(write=False)
         object.__setattr__(self, "normal", normal)
         object.__setattr__(self, "offset", float(self.offset))
+        if self.extent is not None:
+            extent = np.array(self.extent, dtype=np.float64)
+            if extent.shape != (2, 3) or not np.all(extent[0] <= extent[1]):
+                raise ValueError("contact plane extent must be a (2, 3) box [lower, upper]")
+            extent.setflags(write=False)
+            object.__setattr__(self, "extent", extent)
         # The plane as plain floats for the one-row path (derived, so not a field).
         unit = normal / np.linalg.norm(normal)  # as reflect_matrix normalises
         normal_part = np.outer(unit, unit)
@@ -89,6 +100,32 @@ class ContactPlane:
     def signed_distance(self, positions: np.ndarray) -> np.ndarray:
         """``normal·p − offset`` for positions (…, 3): positive inside the volume."""
         return _dot(np.asarray(positions, dtype=np.float64), self.normal) - self.offset
+
+    def covers(self, positions: np.ndarray) -> np.ndarray:
+        """Whether centres (…, 3) lie where the surface is: inside the extent (everywhere without one)."""
+        positions = np.asarray(positions, dtype=np.float64)
+        if self.extent is None:
+            return np.ones(positions.shape[:-1], dtype=bool)
+        return np.all((positions >= self.extent[0]) & (positions <= self.extent[1]), axis=-1)
+
+    def over(self, positions: np.ndarray) -> np.ndarray:
+        """Whether centres (…, 3) lie over (or under) the surface: their foot on the contact plane
+        is inside the extent.  Beside a surface with edges the ball may pass its level."""
+        positions = np.asarray(positions, dtype=np.float64)
+        if self.extent is None:
+            return np.ones(positions.shape[:-1], dtype=bool)
+        foot = positions - self.signed_distance(positions)[..., None] * self.normal
+        return self.covers(foot)
+
+    def _covers_row(self, row: list[float], tau: float, gravity: tuple[float, float, float]) -> bool:
+        """``covers`` of one state's ballistic position τ later (drag's share over τ ≤ a frame is
+        far below any extent's precision)."""
+        if self.extent is None:
+            return True
+        lower, upper = self.extent.tolist()
+        half = 0.5 * tau * tau
+        reached = [row[axis] + tau * row[3 + axis] + half * gravity[axis] for axis in range(3)]
+        return all(low <= value <= high for low, value, high in zip(lower, reached, upper, strict=True))
 
 
 def _dot(vectors: np.ndarray, normal: np.ndarray) -> np.ndarray:
@@ -115,7 +152,8 @@ def reflect_matrix(
 def contact_time(
     model: BallisticModel, x: np.ndarray, dt: float | np.ndarray, plane: ContactPlane
 ) -> np.ndarray:
-    """First τ in [0, dt] where the RK4 path reaches the plane moving towards it; NaN where none.
+    """First τ in [0, dt] where the RK4 path reaches the plane moving towards it; NaN where none
+    (and where the contact lies outside the plane's extent).
 
     (N,) for states (N, 6); a float for one (6,) state.  dt must be positive.
     """
@@ -135,6 +173,10 @@ def contact_time(
         substep = reachable_times[rows] / count
         slot, offset_in_step, found = _locate_contact(model, reachable[rows], substep, count, plane)
         out[candidates[rows]] = np.where(found, slot * substep + offset_in_step, np.nan)
+    if plane.extent is not None:
+        tau = np.nan_to_num(out)[:, None]
+        reached = states[:, :3] + tau * states[:, 3:] + 0.5 * tau**2 * model.gravity
+        out[~plane.covers(reached)] = np.nan
     return float(out[0]) if single else out
 
 
@@ -185,7 +227,10 @@ def _row_contact_time(
     slot, offset_in_step, found = _single.locate_contact(
         model._constants, row, substep, count, plane._data.normal, plane.offset
     )
-    return slot * substep + offset_in_step if found else np.nan
+    if not found:
+        return np.nan
+    tau = slot * substep + offset_in_step
+    return tau if plane._covers_row(row, tau, model._constants[:3]) else np.nan
 
 
 def _few_rows(

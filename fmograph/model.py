@@ -94,13 +94,19 @@ class Ball:
 
 @dataclass(frozen=True)
 class Plane:
-    """A bounce surface ``normal · p = offset`` (world frame, normal into the volume)."""
+    """A bounce surface ``normal · p = offset`` (world frame, normal into the volume).
+
+    ``extent``: None for a plane without edges (a court's walls, floor and ceiling), else a (2, 3)
+    world box ``[lower, upper]`` the ball's centre lies in when it touches this surface (a table):
+    outside the box the ball passes the plane's level freely (no bounce, no "behind the plane").
+    """
 
     name: str
     normal: np.ndarray
     offset: float
     restitution: float = 0.8
     friction: float = 0.0
+    extent: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         normal = np.asarray(self.normal, dtype=float)
@@ -112,6 +118,18 @@ class Plane:
             raise ValueError("plane restitution must lie in [0, 1]")
         if not 0.0 <= self.friction < 1.0:
             raise ValueError("plane friction must lie in [0, 1)")
+        if self.extent is not None:
+            extent = np.asarray(self.extent, dtype=float)
+            if extent.shape != (2, 3) or not np.all(np.isfinite(extent)) or np.any(extent[0] > extent[1]):
+                raise ValueError("plane extent must be [lower [x, y, z], upper [x, y, z]], lower <= upper")
+            object.__setattr__(self, "extent", _frozen_array(extent))
+
+    def covers(self, points: np.ndarray) -> np.ndarray:
+        """Whether points (…, 3) lie where the surface is (inside its extent; everywhere without one)."""
+        points = np.asarray(points, dtype=float)
+        if self.extent is None:
+            return np.ones(points.shape[:-1], dtype=bool)
+        return np.all((points >= self.extent[0]) & (points <= self.extent[1]), axis=-1)
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """Distance of points (…, 3) from the plane, positive inside the volume."""

@@ -10,12 +10,12 @@ copied into this repository), and turns each into a recording a tracker can be s
   z up, origin at the centre of the table surface).  A folder with a ``3D_gt/`` subfolder (TT3D)
   is read from there; other CSV files whose header has no position columns (an index file) are
   skipped and counted.
-* **The table** becomes the scene's ``floor`` plane, z = offset: the offset is estimated from the
-  trajectories' bounce points (local minima of z with the ball falling before and rising after:
-  centre at contact = offset + ball radius; median over all bounces), or taken from the
-  documented frame (offset 0) when no bounce is found.  A trajectory is cut where its centre goes
-  more than a ball diameter below the contact height: past the table's end the infinite plane
-  that stands for the table no longer holds (counted in ``truncated_past_table``).
+* **The table** becomes the scene's ``table`` plane, z = offset, with the table's extent
+  (2.74 × 1.525 m, centred; a ball's radius of margin at the edges): the offset is estimated
+  from the trajectories' bounce points (local minima of z with the ball falling before and
+  rising after: centre at contact = offset + ball radius; median over all bounces), or taken
+  from the documented frame (offset 0) when no bounce is found.  A ``floor`` plane lies 0.76 m
+  below it, so a ball that falls past the table's end flies on down to the floor.
 * **The camera** is a ZED 2i-like 720p RGB-D camera at ``camera_fps``, 3 m behind one end of the
   table and 1.5 m above it, pitched down at the table centre.  For the depth noise it also sees a
   room (walls, ceiling; below the table the table plane extended stands in for the floor), so
@@ -37,7 +37,7 @@ from 30.5 cm rebounds to about 23 cm).
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +56,9 @@ TABLE_TENNIS_BALL = Ball(radius=0.020, mass=0.0027, drag_coefficient=0.5)
 TABLE_RESTITUTION = 0.87
 TABLE_FRICTION = 0.1
 TABLE_LENGTH = 2.74
+TABLE_WIDTH = 1.525
+TABLE_HEIGHT = 0.76  # the playing surface above the floor (ITTF)
+FLOOR_RESTITUTION = 0.8
 CAMERA_BEHIND = 3.0  # metres behind the table's end
 CAMERA_ABOVE = 1.5  # metres above the table surface
 MIN_SAMPLES = 10
@@ -104,7 +107,7 @@ class RealDataset:
     table_offset_source: str
     bounce_points: int
     counts: dict[str, int] = field(default_factory=dict)
-    """Files that were not trajectories, trajectories too short to film, and ones cut past the table."""
+    """Files that were not trajectories, trajectories too short to film, and repeated time samples."""
 
 
 def trajectory_files(folder: str | os.PathLike[str]) -> list[Path]:
@@ -177,19 +180,24 @@ def estimate_table_offset(trajectories: list[RealTrajectory], radius: float) -> 
 
 
 def table_scene(offset: float, fps: float = 60.0, resolution: str = "720p") -> Scene:
-    """The tracker's scene: the virtual camera behind the table's end and the table as the floor."""
+    """The tracker's scene: the virtual camera behind the table's end, the table (a plane with
+    edges) and the floor below it."""
     position = np.array([0.0, -(TABLE_LENGTH / 2 + CAMERA_BEHIND), offset + CAMERA_ABOVE])
     target = np.array([0.0, 0.0, offset])
     pitch = np.degrees(np.arctan2(position[2] - target[2], target[1] - position[1]))
-    floor = Plane("floor", np.array([0.0, 0.0, 1.0]), offset, restitution=TABLE_RESTITUTION,
-                  friction=TABLE_FRICTION)
+    up = np.array([0.0, 0.0, 1.0])
+    edge = np.array([TABLE_WIDTH / 2, TABLE_LENGTH / 2, 0.0]) + TABLE_TENNIS_BALL.radius
+    # The box the ball's centre lies in when it touches the table (its level ± half a metre).
+    extent = np.array([[-edge[0], -edge[1], offset - 0.5], [edge[0], edge[1], offset + 0.5]])
+    table = Plane("table", up, offset, restitution=TABLE_RESTITUTION, friction=TABLE_FRICTION, extent=extent)
+    floor = Plane("floor", up, offset - TABLE_HEIGHT, restitution=FLOOR_RESTITUTION, friction=TABLE_FRICTION)
     return Scene(
         camera=zed_camera(resolution, fps),
         rotation=camera_rotation(pitch),
         translation=position,
         gravity=np.array([0.0, 0.0, -STANDARD_GRAVITY]),
         ball=TABLE_TENNIS_BALL,
-        planes=(floor,),
+        planes=(table, floor),
     )
 
 
@@ -209,14 +217,6 @@ class _Interpolant:
         times = np.atleast_1d(times)
         spin = np.zeros((times.size, 3))
         return np.concatenate([self._position(times), self._velocity(times), spin], axis=1).T
-
-
-def _cut_past_table(trajectory: RealTrajectory, offset: float, radius: float) -> tuple[RealTrajectory, bool]:
-    below = np.flatnonzero(trajectory.position[:, 2] < offset - radius)  # a diameter below contact height
-    if below.size == 0:
-        return trajectory, False
-    keep = int(below[0])
-    return replace(trajectory, t=trajectory.t[:keep], position=trajectory.position[:keep]), True
 
 
 def film(
@@ -267,7 +267,7 @@ def load_real(
     limit: int | None = None,
 ) -> RealDataset:
     """Every trajectory of a folder as a recording (see the module docstring); ``limit`` keeps the first."""
-    counts = {"not_a_trajectory": 0, "too_short": 0, "truncated_past_table": 0, "repeated_time_samples": 0}
+    counts = {"not_a_trajectory": 0, "too_short": 0, "repeated_time_samples": 0}
     trajectories: list[RealTrajectory] = []
     for path in trajectory_files(folder):
         trajectory = read_trajectory(path)
@@ -285,8 +285,6 @@ def load_real(
     scene = table_scene(offset, camera_fps)
     recordings: list[RealRecording] = []
     for index, trajectory in enumerate(trajectories):
-        trajectory, cut = _cut_past_table(trajectory, offset, radius)
-        counts["truncated_past_table"] += int(cut)
         if len(trajectory.t) < MIN_SAMPLES or trajectory.t[-1] * camera_fps < MIN_SAMPLES:
             counts["too_short"] += 1
             continue

@@ -158,7 +158,9 @@ def propagate_kinematic(
                 float(gravity @ plane.normal),
                 remaining,
             )
-            if tau is not None and (hit is None or tau < hit[0]):
+            # A surface with edges (a table) is struck only inside its extent.
+            touches = tau is not None and bool(plane.covers(p + v * tau + 0.5 * gravity * tau**2))
+            if touches and (hit is None or tau < hit[0]):
                 hit = (tau, plane)
         if hit is None or len(contacts) >= params.max_bounces_per_step:
             p = p + v * remaining + 0.5 * gravity * remaining**2
@@ -183,7 +185,7 @@ def _hold_on_planes(p: np.ndarray, v: np.ndarray, scene: Scene) -> tuple[np.ndar
     radius = scene.ball.radius
     for plane in scene.planes:
         depth = plane.offset + radius - float(plane.normal @ p)
-        if depth > 0.0:
+        if depth > 0.0 and bool(plane.covers(p + depth * plane.normal)):
             p = p + depth * plane.normal
             inward = float(v @ plane.normal)
             if inward < 0.0:

@@ -174,7 +174,8 @@ def test_film_a_bouncing_flight(tmp_path: Path) -> None:
     assert recording.truth.visible is not None and recording.truth.visible.all()
     true_rows = recording.labels.is_true
     assert true_rows.sum() >= 25  # a few misses at most
-    assert scene.plane("floor").offset == offset and scene.ball.radius == 0.02
+    assert scene.plane("table").offset == offset and scene.ball.radius == 0.02
+    assert scene.plane("table").extent is not None and scene.plane("floor").offset == offset - 0.76
 
 
 @pytest.mark.real
@@ -190,3 +191,43 @@ def test_real_trajectories_compare(monkeypatch: pytest.MonkeyPatch) -> None:
     assert result.name == "real" and result.runs == 3
     assert result.rows["batch"]["coverage"] > 0.8
     assert "real table-tennis trajectories" in markdown(comparison)
+
+
+def _past_the_table_end(scene, seconds: float = 0.55) -> tuple[np.ndarray, np.ndarray]:
+    """A drive that clears the far end of the table and falls on below its level (the tracker's own
+    gravity + drag, so only the table's edge is under test)."""
+    from fmograph.smoother.options import SmootherOptions
+    from fmograph.smoother.setup import ballistic_model
+
+    model = ballistic_model(scene, SmootherOptions())
+    t = np.arange(0.0, seconds, 1 / 180)
+    x = np.array([0.1, 0.3, 0.35, 0.2, 5.0, 0.8])
+    states = [x]
+    for dt in np.diff(t):
+        x = model.propagate(x[None], float(dt))[0]
+        states.append(x)
+    return t, np.array(states)[:, :3]
+
+
+def test_a_ball_past_the_tables_end_is_not_held_above_its_level(tmp_path: Path) -> None:
+    """The table has edges: a flight beyond its end drops below the table's level without a bounce.
+    With the table as an infinite plane the tracker must keep the ball above it (and fails)."""
+    from dataclasses import replace
+
+    from fmograph.metrics import position_errors
+    from fmograph.real import RealTrajectory
+    from fmograph.smoother import smooth
+
+    scene = table_scene(0.0)
+    t, position = _past_the_table_end(scene)
+    assert position[-1, 2] < -0.3 and position[-1, 1] > 1.6  # ends well below the table, past its end
+    trajectory = RealTrajectory("drive", str(tmp_path / "drive.csv"), t, position)
+    recording = film(trajectory, scene, seed=3)
+    track = smooth(recording.detections, scene)
+    errors = position_errors(track, recording.truth)
+    assert np.mean(errors) < 0.03
+    assert not [b for b in track.bounces if b.plane == "table"]
+    endless = replace(scene.plane("table"), extent=None)
+    infinite = scene.with_planes((endless, scene.plane("floor")))
+    held = position_errors(smooth(recording.detections, infinite), recording.truth)
+    assert np.mean(held) > 2 * np.mean(errors)

@@ -150,6 +150,24 @@ def test_bounce_map_is_continuous_where_the_contact_leaves_the_interval() -> Non
         assert after[5] == pytest.approx(0.8 * (speed + 9.81 * DT), abs=1e-5)
 
 
+@pytest.mark.parametrize("rows", [1, 40], ids=["one-row", "batched"])
+def test_no_contact_beside_a_surface_with_edges(rows: int) -> None:
+    """A table-like floor ending at x = 0.5: a path landing beyond the edge passes its level."""
+    table = ContactPlane(FLOOR.normal, FLOOR.offset, extent=np.array([[-0.5, -0.5, -1.0], [0.5, 0.5, 1.0]]))
+    states = hitting_states(FLOOR, 5, rows)
+    landing = states[:, :3] + states[:, 3:] * contact_time(NO_FORCES, states, DT, FLOOR)[:, None]
+    over = table.covers(landing)
+    assert 0 < over.sum() < rows or rows == 1
+    tau = contact_time(NO_FORCES, states, DT, table)
+    np.testing.assert_array_equal(np.isfinite(tau), over)
+    np.testing.assert_allclose(tau[over], contact_time(NO_FORCES, states, DT, FLOOR)[over])
+    beside = states[0].copy()
+    beside[0] += 2.0  # far past the edge
+    assert np.isnan(contact_time(NO_FORCES, beside, DT, table))
+    assert np.isfinite(contact_time(NO_FORCES, beside, DT, FLOOR))
+    assert not table.over(beside[None, :3])[0] and FLOOR.over(beside[None, :3])[0]
+
+
 def test_single_state_and_per_row_parameters() -> None:
     states = hitting_states(FLOOR, seed=4, rows=3)
     batch = propagate_bounce(NO_FORCES, states, DT, FLOOR, np.array([0.5, 0.6, 0.7]), 0.1)

@@ -61,6 +61,7 @@ def test_round_trip_through_a_file(tmp_path: Path) -> None:
         planes=(
             Plane("floor", np.array([0.0, 0.0, 1.0]), 0.0, 0.9, 0.2),
             Plane("wall", np.array([1.0, 0, 0]), -2.0),
+            Plane("table", np.array([0.0, 0, 1]), 0.76, extent=np.array([[-0.8, -1.4, 0.5], [0.8, 1.4, 1]])),
         ),
     )
     path = tmp_path / "scene.json"
@@ -69,6 +70,8 @@ def test_round_trip_through_a_file(tmp_path: Path) -> None:
     assert scene_to_dict(back) == scene_to_dict(scene)
     np.testing.assert_array_equal(back.rotation, scene.rotation)
     assert json.loads(path.read_text())["planes"][1]["name"] == "wall"
+    assert back.plane("wall").extent is None and "extent" not in json.loads(path.read_text())["planes"][1]
+    np.testing.assert_array_equal(back.plane("table").extent, [[-0.8, -1.4, 0.5], [0.8, 1.4, 1.0]])
 
 
 def test_four_term_distortion_gets_k3_zero() -> None:
@@ -126,6 +129,10 @@ def test_pose_gravity_and_plane_errors() -> None:
     twice = [{"name": "w", "normal": [1, 0, 0]}, {"name": "w", "normal": [0, 1, 0]}]
     assert "used twice" in field_error({"camera": camera, "planes": twice}).message
     assert field_error({"camera": camera, "ball": {"radius": 0}}).field == "ball"
+    flat = [{"name": "table", "normal": [0, 0, 1], "extent": [[0, 0, 0], [1, 1]]}]
+    assert field_error({"camera": camera, "planes": flat}).field == "planes[0].extent"
+    inverted = [{"name": "table", "normal": [0, 0, 1], "extent": [[1, 0, 0], [0, 1, 1]]}]
+    assert "lower <= upper" in field_error({"camera": camera, "planes": inverted}).message
 
 
 def test_free_text_keys_are_allowed() -> None:

@@ -10,6 +10,9 @@ the image centre, ``fps`` to 60, ``distortion`` to none)::
      "ball": {"radius": 0.028575, "mass": 0.0397, "drag_coefficient": 0.5},
      "planes": [{"name": "floor", "normal": [0, 0, 1], "offset": 0.0, "restitution": 0.8, "friction": 0.1}]}
 
+A plane may have an ``"extent": [[x, y, z], [x, y, z]]`` (lower and upper corner of a world box):
+a surface with edges, such as a table, that the ball's centre touches only inside that box.
+
 Unknown keys are errors (a misspelt ``"gravty"`` must not silently mean default gravity),
 except the free-text top-level keys ``name``, ``description`` and ``notes``.
 """
@@ -35,7 +38,7 @@ FREE_TEXT_KEYS = frozenset({"name", "description", "notes"})
 CAMERA_KEYS = frozenset({"width", "height", "fx", "fy", "cx", "cy", "fps", "distortion"})
 POSE_KEYS = frozenset({"R", "t"})
 BALL_KEYS = frozenset({"radius", "mass", "drag_coefficient"})
-PLANE_KEYS = frozenset({"name", "normal", "offset", "restitution", "friction"})
+PLANE_KEYS = frozenset({"name", "normal", "offset", "restitution", "friction", "extent"})
 _REQUIRED = object()
 
 
@@ -165,6 +168,7 @@ def _planes(path: str, value: object) -> tuple[Plane, ...]:
                     offset=fields.number("offset", 0.0),
                     restitution=fields.number("restitution", 0.8),
                     friction=fields.number("friction", 0.0),
+                    extent=fields.array("extent", (2, 3), None),
                 )
             )
         except ValueError as error:
@@ -229,6 +233,7 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
                 "offset": plane.offset,
                 "restitution": plane.restitution,
                 "friction": plane.friction,
+                **({} if plane.extent is None else {"extent": plane.extent.tolist()}),
             }
             for plane in scene.planes
         ],

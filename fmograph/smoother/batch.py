@@ -231,7 +231,9 @@ def join_segments(
         return []
 
     def inside(position: np.ndarray) -> bool:
-        return all(float(position @ plane.normal) >= plane.offset for plane in planes)
+        return all(
+            float(position @ plane.normal) >= plane.offset or not plane.over(position) for plane in planes
+        )
 
     joined = [segments[0]]
     for nxt in segments[1:]:
@@ -1753,7 +1755,8 @@ def _label_velocity_change(ctx: _Context, position: np.ndarray, before: np.ndarr
     a speed-up away from every plane is a racquet hit; anything else is ``unknown``."""
     for plane, name in zip(ctx.surfaces.planes, ctx.surfaces.names, strict=True):
         distance = float(position @ plane.normal - plane.offset)
-        if distance < 0.25 and before[3:] @ plane.normal < 0 < after[3:] @ plane.normal:
+        over = bool(plane.over(position))
+        if over and distance < 0.25 and before[3:] @ plane.normal < 0 < after[3:] @ plane.normal:
             return name
     if np.linalg.norm(after[3:]) > np.linalg.norm(before[3:]):
         return "hit"

@@ -224,6 +224,11 @@ def contact_hypotheses(
         if rows.size == 0:
             continue
         contact = origin + reach[rows, None] * rays[rows]
+        # A surface with edges (a table) is touched only inside its extent.
+        inside = plane.covers(contact)
+        rows, contact = rows[inside], contact[inside]
+        if rows.size == 0:
+            continue
         velocity, chi2 = anchored_fits(
             rig,
             contact,

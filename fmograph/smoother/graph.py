@@ -419,6 +419,10 @@ def _volume_bounds(
     unseen = np.ones(states.shape[0], dtype=bool)
     unseen[problem.meas_state] = False
     distance[unseen, -1] = 0.0
+    # A surface with edges (a table) only bounds the states above or below it.
+    for index, plane in enumerate(problem.surfaces.planes):
+        if plane.extent is not None:
+            distance[~plane.over(states[:, :3]), index] = 0.0
     state_index, plane_index = np.nonzero(distance < 0.0)
     A = np.zeros((state_index.size, 1, 6))
     A[:, 0, :3] = normals_arr[plane_index] / VOLUME_SIGMA
@@ -801,7 +805,11 @@ def schedule_bounces(
             distance = states[interval : interval + 2, :3] @ plane.normal - plane.offset
             speed = float(np.linalg.norm(states[interval, 3:]))
             approach = -float(states[interval, 3:] @ plane.normal)
-            near = np.min(np.abs(distance)) < 0.3 + speed * dt[interval] and approach >= MIN_BOUNCE_SPEED
+            near = (
+                np.min(np.abs(distance)) < 0.3 + speed * dt[interval]
+                and approach >= MIN_BOUNCE_SPEED
+                and bool(np.any(plane.over(states[interval : interval + 2, :3])))
+            )
             if near or keep_previous:
                 planes[interval] = plane_index
     _drop_quick_returns(planes, new_kinds, model, t)

@@ -73,11 +73,13 @@ class FastForecaster:
                 if not crossed:
                     continue
                 # One plane crossed: contact_time finds its contact at that sign change, so it is
-                # first_contact's answer; at a corner first_contact decides which comes first.
+                # first_contact's answer (unless the plane has edges the contact may lie beyond);
+                # at a corner first_contact decides which comes first.
                 start = nodes[offset * substeps]
+                single = next(iter(crossed)) if len(crossed) == 1 else NO_PLANE
                 plane = (
-                    next(iter(crossed))
-                    if len(crossed) == 1
+                    single
+                    if single != NO_PLANE and self.surfaces.planes[single].extent is None
                     else first_contact(self.model, self.surfaces, np.array(start), step)[0]
                 )
                 if plane != NO_PLANE:

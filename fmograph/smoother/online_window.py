@@ -130,11 +130,16 @@ class OnlineContext:
     def possible(self, x: np.ndarray) -> bool:
         """Whether a state can be the ball: inside the room (give or take) and in front of the camera."""
         px, py, pz = x[:3].tolist()
-        for nx, ny, nz, offset in self._planes:
-            if nx * px + ny * py + nz * pz - offset < -ROOM_TOLERANCE:
+        for index, (nx, ny, nz, offset) in enumerate(self._planes):
+            if nx * px + ny * py + nz * pz - offset < -ROOM_TOLERANCE and self.over_surface(index, x):
                 return False
         ax, ay, az, tx, ty, tz = self._optical_axis
         return ((px - tx) * ax + (py - ty) * ay) + (pz - tz) * az > MIN_CAMERA_DEPTH
+
+    def over_surface(self, plane: int, x: np.ndarray) -> bool:
+        """Whether the state lies over (or under) the plane's surface: inside its extent, if it has one."""
+        surface = self.surfaces.planes[plane]
+        return surface.extent is None or bool(surface.over(x[None, :3])[0])
 
     def near_plane(self, states: np.ndarray, dt: np.ndarray) -> np.ndarray:
         """(N,) whether each state might reach a plane within its dt (first_contact's reach test)."""
@@ -531,6 +536,7 @@ class TrackWindow:
         distance = context.normals @ start[:3] - context.offsets
         approach = context.normals @ start[3:]
         beyond = np.flatnonzero((distance < 0.0) & (approach < 0.0))
+        beyond = np.array([index for index in beyond if context.over_surface(int(index), start)], dtype=int)
         return int(beyond[np.argmin(distance[beyond])]) if beyond.size else NO_PLANE
 
     def _bounces_nearby(self, key: int, plane: int) -> bool:

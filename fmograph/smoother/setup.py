@@ -37,9 +37,12 @@ def pinhole_rig(scene: Scene) -> PinholeRig:
 
 
 def contact_planes(scene: Scene) -> tuple[ContactPlane, ...]:
-    """Scene planes moved inwards by the ball radius: where the centre is at contact."""
+    """Scene planes moved inwards by the ball radius: where the centre is at contact (within
+    the plane's extent, a box for the centre, where it has one)."""
     return tuple(
-        ContactPlane(normal=np.asarray(p.normal, dtype=float), offset=p.offset + scene.ball.radius)
+        ContactPlane(
+            normal=np.asarray(p.normal, dtype=float), offset=p.offset + scene.ball.radius, extent=p.extent
+        )
         for p in scene.planes
     )
 
