@@ -209,7 +209,8 @@ def _past_the_table_end(scene, seconds: float = 0.55) -> tuple[np.ndarray, np.nd
     return t, np.array(states)[:, :3]
 
 
-def test_a_ball_past_the_tables_end_is_not_held_above_its_level(tmp_path: Path) -> None:
+@pytest.mark.parametrize("mode", ["batch", "online"])
+def test_a_ball_past_the_tables_end_is_not_held_above_its_level(tmp_path: Path, mode: str) -> None:
     """The table has edges: a flight beyond its end drops below the table's level without a bounce.
     With the table as an infinite plane the tracker must keep the ball above it (and fails)."""
     from dataclasses import replace
@@ -223,11 +224,11 @@ def test_a_ball_past_the_tables_end_is_not_held_above_its_level(tmp_path: Path) 
     assert position[-1, 2] < -0.3 and position[-1, 1] > 1.6  # ends well below the table, past its end
     trajectory = RealTrajectory("drive", str(tmp_path / "drive.csv"), t, position)
     recording = film(trajectory, scene, seed=3)
-    track = smooth(recording.detections, scene)
+    track = smooth(recording.detections, scene, mode=mode)
     errors = position_errors(track, recording.truth)
-    assert np.mean(errors) < 0.03
+    assert np.mean(errors) < (0.03 if mode == "batch" else 0.08)
     assert not [b for b in track.bounces if b.plane == "table"]
     endless = replace(scene.plane("table"), extent=None)
     infinite = scene.with_planes((endless, scene.plane("floor")))
-    held = position_errors(smooth(recording.detections, infinite), recording.truth)
-    assert np.mean(held) > 2 * np.mean(errors)
+    held = position_errors(smooth(recording.detections, infinite, mode=mode), recording.truth)
+    assert np.mean(held) > 4 * np.mean(errors)

@@ -435,7 +435,9 @@ class OnlineSmoother:
         ):
             lagged.extend(self._end_track())
         confirmed = [
-            h for h in self._tentatives if h.confirmable(self.options) and self.context.possible(h.x)
+            h
+            for h in self._tentatives
+            if h.confirmable(self.options) and self.context.possible(h.x, new=True)
         ]
         window_frames = self.options.confirm_window
         track_confidence = self._track_confidence()
@@ -456,7 +458,7 @@ class OnlineSmoother:
             if not h.confirmable(self.options)
             and not h.missed_twice()
             and t - h.last_hit_time < TENTATIVE_PATIENCE
-            and self.context.possible(h.x)
+            and self.context.possible(h.x, new=True)
         ]
         fresh = ~used
         if self._window is not None and gating.chosen >= 0:
@@ -551,7 +553,7 @@ class OnlineSmoother:
                 shadow.clear_depths += 1
             shadow.own_drops += int(taken.depth_dropped)
         shadow.track_drops += int(clear_drop)
-        if shadow.hopeless(self.options) or not self.context.possible(shadow.hypothesis.x):
+        if shadow.hopeless(self.options) or not self.context.possible(shadow.hypothesis.x, new=True):
             self._forget_shadow()
 
     def _end_track(self) -> list[StateEstimate]:

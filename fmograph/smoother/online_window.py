@@ -127,11 +127,17 @@ class OnlineContext:
         axis = self.rig.rotation[:, 2].tolist()  # p_cam_z = (p − t)·R[:, 2]
         object.__setattr__(self, "_optical_axis", (*axis, *self.rig.translation.tolist()))
 
-    def possible(self, x: np.ndarray) -> bool:
-        """Whether a state can be the ball: inside the room (give or take) and in front of the camera."""
+    def possible(self, x: np.ndarray, *, new: bool = False) -> bool:
+        """Whether a state can be the ball: inside the room (give or take) and in front of the camera.
+
+        A track may follow the ball past a table's edge and below its level; a ``new`` hypothesis
+        there is far likelier a depth bled to the floor or wall behind (the camera looks down on
+        the table), so for one a surface with edges bounds the room as if it had none.
+        """
         px, py, pz = x[:3].tolist()
         for index, (nx, ny, nz, offset) in enumerate(self._planes):
-            if nx * px + ny * py + nz * pz - offset < -ROOM_TOLERANCE and self.over_surface(index, x):
+            outside = nx * px + ny * py + nz * pz - offset < -ROOM_TOLERANCE
+            if outside and (new or self.over_surface(index, x)):
                 return False
         ax, ay, az, tx, ty, tz = self._optical_axis
         return ((px - tx) * ax + (py - ty) * ay) + (pz - tz) * az > MIN_CAMERA_DEPTH
