@@ -6,6 +6,8 @@ frame (what an RGB-D camera such as the ZED reports per pixel).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import cv2
 import numpy as np
 
@@ -101,7 +103,10 @@ def background_depth(scene: Scene, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     )
     normals = np.array([plane.normal for plane in scene.planes]).reshape(-1, 3)
     offsets = np.array([plane.offset for plane in scene.planes], dtype=float)
-    return first_plane_depth(rays_cam, scene.rotation, scene.translation, normals, offsets)
+    # An extent bounds the ball's centre at contact; the surface itself lies a radius below it.
+    radius = scene.ball.radius
+    extents = [None if p.extent is None else p.extent - radius * p.normal for p in scene.planes]
+    return first_plane_depth(rays_cam, scene.rotation, scene.translation, normals, offsets, extents)
 
 
 def first_plane_depth(
@@ -110,17 +115,23 @@ def first_plane_depth(
     translation: np.ndarray,
     normals: np.ndarray,
     offsets: np.ndarray,
+    extents: Sequence[np.ndarray | None] | None = None,
 ) -> np.ndarray:
     """z-depth at which each camera ray (…, 3), scaled to z-depth 1, first meets one of the planes
     ``normals·p = offsets`` from their inside (the camera at ``translation`` with orientation
-    ``rotation``); NaN where it meets none."""
+    ``rotation``); NaN where it meets none.  ``extents`` (per plane, None for none): a plane with
+    one is met only where the meeting point lies in that (2, 3) world box."""
     rays = rays_cam @ rotation.T  # z-depth 1 along each ray, in the world frame
     depth = np.full(rays.shape[:-1], np.inf)
-    for normal, offset in zip(normals, offsets, strict=True):
+    extents = extents if extents is not None else [None] * len(offsets)
+    for normal, offset, extent in zip(normals, offsets, extents, strict=True):
         approach = rays @ normal
         gap = offset - float(normal @ translation)
         with np.errstate(divide="ignore", invalid="ignore"):
             reach = gap / approach
         hit = (approach < 0) & (reach > 0)
+        if extent is not None:
+            point = translation + np.where(hit, reach, 0.0)[..., None] * rays
+            hit &= np.all((point >= extent[0]) & (point <= extent[1]), axis=-1)
         depth = np.where(hit & (reach < depth), reach, depth)
     return np.where(np.isfinite(depth), depth, np.nan)

@@ -18,8 +18,8 @@ copied into this repository), and turns each into a recording a tracker can be s
   below it, so a ball that falls past the table's end flies on down to the floor.
 * **The camera** is a ZED 2i-like 720p RGB-D camera at ``camera_fps``, 3 m behind one end of the
   table and 1.5 m above it, pitched down at the table centre.  For the depth noise it also sees a
-  room (walls, ceiling and the floor), so bleeding depths and clutter have a background (the
-  simulator's depth model treats the table as a plane without edges).
+  room (walls, ceiling and the floor), so bleeding depths and clutter have a background (past the
+  table's edges, the floor behind).
 * **Detections** come from :func:`fmograph.sim.noise.detections_from_truth` on the real positions
   — the same misses, heavy-tailed pixel noise, streaks, false positives and depth model as the
   simulated scenarios.  The positions between samples (exposure sweep, frame times) come from a

@@ -232,3 +232,27 @@ def test_a_ball_past_the_tables_end_is_not_held_above_its_level(tmp_path: Path, 
     infinite = scene.with_planes((endless, scene.plane("floor")))
     held = position_errors(smooth(recording.detections, infinite, mode=mode), recording.truth)
     assert np.mean(held) > 4 * np.mean(errors)
+
+
+def test_the_surface_behind_a_ball_past_the_tables_end_is_the_floor() -> None:
+    """Seen past the table's end and below its level, the ball has the floor behind it, for the
+    tracker's bleed test (``camera.background_depth``) and the simulated sensor's bleed
+    (``sim.court.depth_behind``) alike; an endless table would lie in front of it."""
+    from dataclasses import replace
+
+    from fmograph.camera import background_depth, project
+    from fmograph.sim.court import depth_behind
+
+    scene = table_scene(0.0)
+    ball = np.array([[0.2, 3.0, -0.3]])  # its ray clears the table's far edge
+    u, v, z = project(scene, ball)
+    floor_only = scene.with_planes((scene.plane("floor"),))
+    endless = scene.with_planes((replace(scene.plane("table"), extent=None), scene.plane("floor")))
+    for surface in (background_depth(scene, u, v)[0], depth_behind(scene, ball)[0]):
+        assert surface > z[0]
+    np.testing.assert_allclose(background_depth(scene, u, v), background_depth(floor_only, u, v))
+    assert background_depth(endless, u, v)[0] < z[0] and depth_behind(endless, ball)[0] < z[0]
+    # Over the table it is the table.
+    over = np.array([[0.2, -0.5, 0.2]])
+    u, v, _ = project(scene, over)
+    np.testing.assert_allclose(background_depth(scene, u, v), background_depth(endless, u, v))

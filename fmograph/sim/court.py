@@ -123,6 +123,13 @@ def exit_points(scene: Scene, origins: np.ndarray, directions: np.ndarray) -> np
     with np.errstate(divide="ignore", invalid="ignore"):
         distance = (offsets[None, :] - origins @ normals.T) / along
     distance = np.where(along < 0, distance, np.inf)
+    # A surface with edges (a table) is seen only where the ray meets it inside its extent (a box
+    # for the ball's centre at contact: the surface lies a radius below it).
+    for index, plane in enumerate(scene.planes):
+        if plane.extent is not None:
+            reach = np.where(np.isfinite(distance[:, index]), distance[:, index], 0.0)
+            seen = plane.covers(origins + reach[:, None] * directions + scene.ball.radius * plane.normal)
+            distance[~seen, index] = np.inf
     nearest_exit = np.min(distance, axis=1)
     nearest_exit = np.where(np.isfinite(nearest_exit), nearest_exit, np.nan)
     return origins + nearest_exit[:, None] * directions

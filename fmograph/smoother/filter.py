@@ -189,7 +189,8 @@ def _ray(rig: PinholeRig, uv: np.ndarray) -> np.ndarray:
 def _depth_behind(rig: PinholeRig, surfaces: Surfaces, ray_cam: np.ndarray) -> float:
     """z-depth of the first plane along a camera ray (NO_BACKGROUND_DEPTH where it meets none)."""
     normals, offsets = surfaces.normals, surfaces.offsets
-    depth = float(first_plane_depth(ray_cam, rig.rotation, rig.translation, normals, offsets))
+    extents = [plane.extent for plane in surfaces.planes]
+    depth = float(first_plane_depth(ray_cam, rig.rotation, rig.translation, normals, offsets, extents))
     return depth if isfinite(depth) else NO_BACKGROUND_DEPTH
 
 
