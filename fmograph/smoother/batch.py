@@ -26,7 +26,7 @@ from fmograph.smoother.gating import NO_BACKGROUND_DEPTH, bleed_more_likely, can
 from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, flight_pieces, solve_segment
 from fmograph.smoother.launch import LAUNCH_STATES, fitted_state, launch_velocity
 from fmograph.smoother.options import SmootherOptions
-from fmograph.smoother.reverse import FLIP, reverse_filter, time_reversed
+from fmograph.smoother.reverse import propagated_back, reverse_filter
 from fmograph.smoother.setup import (
     Measurements,
     ballistic_model,
@@ -566,7 +566,6 @@ def _propagated(ctx: _Context, states: np.ndarray, t: np.ndarray, anchor: int) -
     anchor = anchor % len(t)
     model = ballistic_model(ctx.scene, ctx.options)
     surfaces = ctx.surfaces
-    reversed_model, reversed_surfaces = time_reversed(model, surfaces)
     result = states.copy()
     identity = np.eye(6)
     max_speed = ctx.options.max_speed
@@ -576,13 +575,12 @@ def _propagated(ctx: _Context, states: np.ndarray, t: np.ndarray, anchor: int) -
         if not np.linalg.norm(x[3:]) < max_speed:
             break
         result[k] = x
-    x = FLIP * states[anchor]
-    # Reversed drag speeds the ball up (it blows up in finite time): stop at the speed bound.
-    for k in range(anchor - 1, max(-1, anchor - 1 - PROPAGATION_FRAMES), -1):
-        x, _, _ = predict(reversed_model, reversed_surfaces, x, identity, float(t[k + 1] - t[k]), ctx.options)
-        if not np.linalg.norm(x[3:]) < max_speed:
-            break
-        result[k] = FLIP * x
+    first = max(0, anchor - PROPAGATION_FRAMES)
+    back, _, _ = propagated_back(
+        model, surfaces, states[anchor], identity, float(t[anchor]), t[first:anchor], ctx.options
+    )
+    reached = ~np.isnan(back[:, 0])  # up to where reversed drag passes the speed bound
+    result[first:anchor][reached] = back[reached]
     return result
 
 

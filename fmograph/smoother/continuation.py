@@ -25,10 +25,10 @@ import numpy as np
 
 from factors.measurement import PinholeRig
 from factors.motion import BallisticModel
-from fmograph.smoother.filter import NO_PLANE, FilteredSegment, Surfaces, predict
+from fmograph.smoother.filter import NO_PLANE, FilteredSegment, Surfaces
 from fmograph.smoother.gating import candidate_innovations
 from fmograph.smoother.options import SmootherOptions
-from fmograph.smoother.reverse import FLIP, time_reversed
+from fmograph.smoother.reverse import propagated_back
 from fmograph.smoother.setup import Measurements
 
 RANGED_DEPTHS = 5
@@ -92,20 +92,11 @@ def _restarted_head(
     flight misses most of the earlier track's detections."""
     anchor = min(SETTLED_STATES, len(later.frame) - 1)
     times = np.concatenate([earlier.t, later.t[:anchor]])
-    count = len(times)
-    states = np.empty((count, 6))
-    covariances = np.empty((count, 6, 6))
-    planes = np.full(count + 1, NO_PLANE)  # planes[k]: entered in the interval ending at state k
-    reversed_model, reversed_surfaces = time_reversed(model, surfaces)
-    x, P = FLIP * later.state[anchor], FLIP[:, None] * later.covariance[anchor] * FLIP[None, :]
-    following_t = float(later.t[anchor])
-    for k in range(count - 1, -1, -1):
-        x, P, plane = predict(reversed_model, reversed_surfaces, x, P, following_t - float(times[k]), options)
-        if not np.linalg.norm(x[3:]) < options.max_speed:
-            return None  # reversed drag runs away: no flight to compare with
-        states[k], covariances[k] = FLIP * x, FLIP[:, None] * P * FLIP[None, :]
-        planes[k + 1] = plane
-        following_t = float(times[k])
+    states, covariances, planes = propagated_back(
+        model, surfaces, later.state[anchor], later.covariance[anchor], float(later.t[anchor]), times, options
+    )
+    if np.isnan(states[0, 0]):
+        return None  # reversed drag runs away: no flight to compare with
     association = earlier.association.copy()
     taken = np.flatnonzero(association >= 0)
     distance2 = np.array([
@@ -126,5 +117,6 @@ def _restarted_head(
         association=association,
         # Its depths were gated against a wrong range: the graph decides them anew.
         depth_used=np.zeros(size, dtype=bool),
-        bounce_plane=planes[:size],
+        # bounce_plane[k]: the plane entered in the interval ending at state k.
+        bounce_plane=np.concatenate([[NO_PLANE], planes[: size - 1]]),
     )

@@ -51,6 +51,10 @@ class Surfaces:
         return offsets
 
     @cached_property
+    def extents(self) -> tuple[np.ndarray | None, ...]:
+        return tuple(p.extent for p in self.planes)
+
+    @cached_property
     def _plane_floats(self) -> tuple[tuple[float, float, float, float], ...]:
         """(n_x, n_y, n_z, offset) per plane as floats, for the per-frame reach test."""
         return tuple((*p.normal.tolist(), p.offset) for p in self.planes)
@@ -188,9 +192,8 @@ def _ray(rig: PinholeRig, uv: np.ndarray) -> np.ndarray:
 
 def _depth_behind(rig: PinholeRig, surfaces: Surfaces, ray_cam: np.ndarray) -> float:
     """z-depth of the first plane along a camera ray (NO_BACKGROUND_DEPTH where it meets none)."""
-    normals, offsets = surfaces.normals, surfaces.offsets
-    extents = [plane.extent for plane in surfaces.planes]
-    depth = float(first_plane_depth(ray_cam, rig.rotation, rig.translation, normals, offsets, extents))
+    planes = (surfaces.normals, surfaces.offsets, surfaces.extents)
+    depth = float(first_plane_depth(ray_cam, rig.rotation, rig.translation, *planes))
     return depth if isfinite(depth) else NO_BACKGROUND_DEPTH
 
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from factors.measurement import PinholeRig
 from factors.motion import BallisticModel
-from fmograph.smoother.filter import Surfaces, predict
+from fmograph.smoother.filter import NO_PLANE, Surfaces, predict
 from fmograph.smoother.gating import candidate_innovations, kalman_step
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import Measurements
@@ -35,6 +35,38 @@ def time_reversed(model: BallisticModel, surfaces: Surfaces) -> tuple[BallisticM
         restitution=1.0 / restitution,
         friction=1.0 - 1.0 / np.maximum(1.0 - surfaces.friction, 0.05),
     )
+
+
+def propagated_back(
+    model: BallisticModel,
+    surfaces: Surfaces,
+    state: np.ndarray,
+    covariance: np.ndarray,
+    t_state: float,
+    times: np.ndarray,
+    options: SmootherOptions,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(state, covariance)`` at ``t_state`` run back in time (no measurements) to each of the
+    increasing ``times`` before it: states (K, 6), covariances (K, 6, 6) and, per time, the plane
+    entered in the forward interval from it to the next time (or to ``t_state``; NO_PLANE if none).
+
+    Reversed drag speeds the ball up (it blows up in finite time): from the first time where the
+    speed passes ``options.max_speed`` back, the rows are NaN (planes NO_PLANE).
+    """
+    reversed_model, reversed_surfaces = time_reversed(model, surfaces)
+    count = len(times)
+    states = np.full((count, 6), np.nan)
+    covariances = np.full((count, 6, 6), np.nan)
+    planes = np.full(count, NO_PLANE)
+    x, P = FLIP * state, FLIP[:, None] * covariance * FLIP[None, :]
+    following = float(t_state)
+    for k in range(count - 1, -1, -1):
+        x, P, plane = predict(reversed_model, reversed_surfaces, x, P, following - float(times[k]), options)
+        if not np.linalg.norm(x[3:]) < options.max_speed:
+            break
+        states[k], covariances[k], planes[k] = FLIP * x, FLIP[:, None] * P * FLIP[None, :], plane
+        following = float(times[k])
+    return states, covariances, planes
 
 
 def reverse_filter(
