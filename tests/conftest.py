@@ -165,3 +165,19 @@ def ball_and_distractor(ball_conf: float, distractor_conf: float) -> tuple[Detec
         h=joined("h"), conf=conf, depth=joined("depth"),
     )
     return detections, scene, is_ball
+
+
+def distractor_at_the_start() -> tuple[Scene, Truth, Detections, np.ndarray]:
+    """A ball flying away from the camera, its first depth at frame 3, and in frame 0 (listed
+    first, so seeded first) a faint distractor 35 px beside it: (scene, truth, detections, is_ball)."""
+    scene = make_floor_scene()
+    truth = make_parabola_truth(scene, np.array([-0.5, -0.3, 3.0]), np.array([1.0, -1.0, 6.0]), 30)
+    ball = make_exact_detections(scene, truth)
+    depth = np.where(np.isin(ball.frame, [0, 1, 2, 4]), np.nan, ball.depth)
+    u = np.r_[ball.u[0] - 20.0, ball.u]
+    v = np.r_[ball.v[0] + 28.0, ball.v]
+    detections = Detections.from_arrays(
+        np.r_[0, ball.frame], u, v, fps=scene.camera.fps, t=np.r_[0.0, ball.t], w=np.r_[5.0, ball.w],
+        h=np.r_[5.0, ball.h], conf=np.r_[0.15, np.full(len(ball), 0.9)], depth=np.r_[4.5, depth],
+    )  # fmt: skip
+    return scene, truth, detections, np.r_[False, np.ones(len(ball), bool)]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from conftest import ball_and_distractor
+from conftest import ball_and_distractor, distractor_at_the_start
 
 from fmograph.model import Detections
 from fmograph.smoother.batch import likely_tracks, scene_surfaces
@@ -92,3 +92,13 @@ def test_a_seed_depth_at_the_plane_behind_is_weighed_as_a_possible_bleed() -> No
     assert abs(clear.z - behind / 2.0) < 0.1  # the surface depth plus the ball's radius
     trusted = seed_depth(rig, surfaces, at_wall, 0, bleed_rate=0.0)
     assert trusted.measured and trusted.sigma == depth_sigma and trusted.z > behind
+
+
+def test_a_track_starts_on_the_ball_not_on_a_distractor_seeded_beside_it() -> None:
+    # Seeded first, the distractor's hypothesis would take the ball's next detections from the
+    # ball's own (both broad, one frame old): the frame's candidates go to the closer one.
+    _, _, detections, is_ball = distractor_at_the_start()
+    segments = _segments(detections, distractor_at_the_start()[0])
+    first = segments[0]
+    assert first.frame[0] == 0 and bool(is_ball[first.association[0]])
+    assert np.all(is_ball[first.association[first.association >= 0]])

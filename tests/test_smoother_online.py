@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from conftest import (
     ball_and_distractor,
+    distractor_at_the_start,
     make_exact_detections,
     make_floor_scene,
     make_parabola_truth,
@@ -80,6 +81,16 @@ def test_a_lag_covering_the_recording_equals_the_batch_smoother() -> None:
     assert abs(ade(online, truth) - ade(batch, truth)) <= 0.1 * ade(batch, truth)
     assert [b.plane for b in online.bounces] == ["floor"]
     assert abs(online.bounces[0].t - batch.bounces[0].t) < 1.0 / scene.camera.fps
+
+
+def test_a_track_confirmed_beside_a_distractor_starts_on_the_ball() -> None:
+    # The distractor in frame 0 is seeded first; had its hypothesis taken the ball's next
+    # detections, the ball's own would have died and the track begun frames later.
+    scene, truth, detections, _ = distractor_at_the_start()
+    lagged = smooth_online(detections, scene, lag=0.5)
+    assert lagged.frame[0] == 0
+    errors = np.linalg.norm(lagged.position - truth.position[lagged.frame], axis=1)
+    assert errors[:10].max() < 0.02
 
 
 def test_lagged_output_is_close_to_batch_and_better_than_filtered() -> None:

@@ -17,7 +17,7 @@ from factors.bounce import ContactPlane, contact_time, propagate_bounce_with_jac
 from factors.measurement import PinholeRig
 from factors.motion import BallisticModel
 from fmograph.camera import first_plane_depth
-from fmograph.smoother.gating import NO_BACKGROUND_DEPTH, candidate_innovations, kalman_step
+from fmograph.smoother.gating import NO_BACKGROUND_DEPTH, assign_nearest, candidate_innovations, kalman_step
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import Measurements
 
@@ -335,10 +335,7 @@ def run_filter(
                 used[local] = True
         # Tentative hypotheses run beside the track on the candidates it did not take: after a
         # racquet hit the track loses the ball, and one of them picks it up.
-        for hyp in tentatives:
-            local = _follow(hyp, candidates, used, frame, t, meas, model, rig, surfaces, options)
-            if local >= 0:
-                used[local] = True
+        _follow_all(tentatives, candidates, used, frame, t, meas, model, rig, surfaces, options)
         if track is not None and t - track.last_hit_time > options.max_gap:
             segments.append(_finish(track))
             track = None
@@ -428,6 +425,48 @@ def _follow(
             taken = int(free[k])
     hyp.record(frame, t, int(candidates[taken]) if taken >= 0 else -1, used_depth, plane)
     return taken
+
+
+def _follow_all(
+    hypotheses: list[_Hypothesis],
+    candidates: np.ndarray,
+    used: np.ndarray,
+    frame: int,
+    t: float,
+    meas: Measurements,
+    model: BallisticModel,
+    rig: PinholeRig,
+    surfaces: Surfaces,
+    options: SmootherOptions,
+) -> None:
+    """:func:`_follow` for several hypotheses at once, the free candidates shared out by
+    :func:`gating.assign_nearest`; ``used`` marks the candidates taken."""
+    planes = []
+    for hyp in hypotheses:
+        hyp.x, hyp.P, plane = predict(model, surfaces, hyp.x, hyp.P, t - hyp.t, options)
+        hyp.t = t
+        planes.append(plane)
+    free = np.flatnonzero(~used)
+    innovations = [
+        candidate_innovations(rig, hyp.x, hyp.P, meas, candidates[free]) if free.size else None
+        for hyp in hypotheses
+    ]
+    choice = (
+        assign_nearest(
+            np.array([innov.pixel_distance2 for innov in innovations]),
+            np.array([hyp.hits_in_last(options.confirm_window) for hyp in hypotheses]),
+            options.gate_pixel,
+        )
+        if free.size and hypotheses
+        else np.full(len(hypotheses), -1)
+    )
+    for hyp, plane, innov, k in zip(hypotheses, planes, innovations, choice.tolist(), strict=True):
+        taken, used_depth = -1, False
+        if k >= 0:
+            hyp.x, hyp.P, used_depth = kalman_step(hyp.x, hyp.P, meas, innov, k, options.gate_depth)
+            taken = int(free[k])
+            used[taken] = True
+        hyp.record(frame, t, int(candidates[taken]) if taken >= 0 else -1, used_depth, plane)
 
 
 def _trim_leading_misses(hyp: _Hypothesis) -> None:

@@ -53,7 +53,7 @@ from fmograph.smoother.filter import (
     seed_depth,
 )
 from fmograph.smoother.forecast import Forecast
-from fmograph.smoother.gating import CandidateInnovations, candidate_innovations, kalman_step
+from fmograph.smoother.gating import CandidateInnovations, assign_nearest, candidate_innovations, kalman_step
 from fmograph.smoother.online_forecast import FastForecaster
 from fmograph.smoother.online_window import (
     HistoryStep,
@@ -263,25 +263,50 @@ def _follow(
     hypothesis: _Tentative, frame: int, t: float, meas: Measurements, used: np.ndarray, context: OnlineContext
 ) -> None:
     """Predict a tentative hypothesis to t, take the nearest free candidate inside the gate, record."""
+    _follow_all([hypothesis], frame, t, meas, used, context)
+
+
+def _follow_all(
+    hypotheses: list[_Tentative],
+    frame: int,
+    t: float,
+    meas: Measurements,
+    used: np.ndarray,
+    context: OnlineContext,
+) -> None:
+    """Predict tentative hypotheses to t, share the free candidates out among them as the batch
+    filter does (:func:`gating.assign_nearest`), update and record each; ``used`` marks the taken."""
     options = context.options
-    hypothesis.x, hypothesis.P, plane = predict(
-        context.model, context.surfaces, hypothesis.x, hypothesis.P, t - hypothesis.t, options
-    )
-    hypothesis.t = t
-    observation = None
+    planes = []
+    for hypothesis in hypotheses:
+        hypothesis.x, hypothesis.P, plane = predict(
+            context.model, context.surfaces, hypothesis.x, hypothesis.P, t - hypothesis.t, options
+        )
+        hypothesis.t = t
+        planes.append(plane)
     free = np.flatnonzero(~used)
-    if free.size:
-        innov = candidate_innovations(context.rig, hypothesis.x, hypothesis.P, meas, free)
-        k = _best_inside_gate(innov, options)
+    innovations = [
+        candidate_innovations(context.rig, h.x, h.P, meas, free) if free.size else None for h in hypotheses
+    ]
+    choice = (
+        assign_nearest(
+            np.array([innov.pixel_distance2 for innov in innovations]),
+            np.array([h.hits_in_last(options.confirm_window) for h in hypotheses]),
+            options.gate_pixel,
+        )
+        if free.size and hypotheses
+        else np.full(len(hypotheses), -1)
+    )
+    for hypothesis, plane, innov, k in zip(hypotheses, planes, innovations, choice.tolist(), strict=True):
+        observation = None
         if k >= 0:
             hypothesis.x, hypothesis.P, use_depth = kalman_step(
                 hypothesis.x, hypothesis.P, meas, innov, k, options.gate_depth
             )
-            observation = _observation(
-                meas, int(free[k]), use_depth, float(np.sqrt(innov.joint_distance2[k]))
-            )
+            distance = float(np.sqrt(innov.joint_distance2[k]))
+            observation = _observation(meas, int(free[k]), use_depth, distance)
             used[free[k]] = True
-    hypothesis.record(frame, t, plane, observation)
+        hypothesis.record(frame, t, plane, observation)
 
 
 def _seed(context: OnlineContext, meas: Measurements, index: int, frame: int, t: float) -> _Tentative:
@@ -428,8 +453,7 @@ class OnlineSmoother:
                     return self._confirm([shadow.hypothesis], frame, t, gating, lagged)
         # Tentative hypotheses run beside the track on the candidates it did not take: after a
         # racquet hit the track loses the ball, and one of them picks it up.
-        for hypothesis in self._tentatives:
-            _follow(hypothesis, frame, t, meas, used, self.context)
+        _follow_all(self._tentatives, frame, t, meas, used, self.context)
         if self._window is not None and (
             self._lost_track or t - self._window.last_hit_time > self.options.max_gap
         ):
