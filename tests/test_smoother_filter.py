@@ -102,26 +102,3 @@ def test_a_track_starts_on_the_ball_not_on_a_distractor_seeded_beside_it() -> No
     first = segments[0]
     assert first.frame[0] == 0 and bool(is_ball[first.association[0]])
     assert np.all(is_ball[first.association[first.association >= 0]])
-
-
-def test_a_depthless_seed_takes_the_range_its_box_size_implies_into_account() -> None:
-    from dataclasses import replace
-
-    from fmograph.sim.scenarios import make_scenario
-    from fmograph.smoother.filter import seed_depth
-
-    scene = make_scenario("1", 0).scene
-    rig, surfaces = pinhole_rig(scene), scene_surfaces(scene)
-    meas, _ = _one_detection_at(scene, float("nan"))
-    span = seed_depth(rig, surfaces, meas, 0)
-    # A box as wide as the ball 1.5 m away: the seed moves towards that range and narrows.
-    side = 0.5 * (rig.fx + rig.fy) * 2.0 * rig.radius / 1.5
-    boxed = replace(meas, box_min=np.array([side]))  # type: ignore[type-var]
-    sized = seed_depth(rig, surfaces, boxed, 0, size_sigma_relative=0.5)
-    assert not sized.measured and sized.sigma < span.sigma
-    assert abs(sized.z - 1.5) < abs(span.z - 1.5) and sized.z > 1.5
-    # A tighter size σ pulls it nearer; none, or no box, leaves the span's prior alone.
-    assert abs(seed_depth(rig, surfaces, boxed, 0, size_sigma_relative=0.1).z - 1.5) < 0.1
-    assert seed_depth(rig, surfaces, boxed, 0) == span
-    unknown = replace(meas, box_min=np.array([np.nan]))  # type: ignore[type-var]
-    assert seed_depth(rig, surfaces, unknown, 0, size_sigma_relative=0.5) == span

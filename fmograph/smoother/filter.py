@@ -218,20 +218,12 @@ class SeedDepth:
 
 
 def seed_depth(
-    rig: PinholeRig,
-    surfaces: Surfaces,
-    meas: Measurements,
-    index: int,
-    bleed_rate: float = 0.0,
-    size_sigma_relative: float | None = None,
+    rig: PinholeRig, surfaces: Surfaces, meas: Measurements, index: int, bleed_rate: float = 0.0
 ) -> SeedDepth:
     """The seed's depth from one detection.
 
     Without a depth the centre lies somewhere on the ray between the camera and the first plane
-    it meets: a uniform prior on that stretch, expressed as a Gaussian; with
-    ``size_sigma_relative`` the box's smaller side (≈ the ball's diameter even when blurred)
-    measures the range too, f·2r/side with that relative σ, and the two are fused (a depthless
-    start otherwise takes its range from a few pixels and gravity alone).  With ``bleed_rate`` > 0
+    it meets: a uniform prior on that stretch, expressed as a Gaussian.  With ``bleed_rate`` > 0
     a measured depth is either the ball's (Gaussian, σ of the depth) or, with that prior rate, a
     reading of the plane behind (the ball then anywhere on the stretch): the two-component
     posterior, moment-matched.  A depth near the plane behind thus seeds a broad prior, and the
@@ -244,12 +236,7 @@ def seed_depth(
     span_mean, span_var = 0.5 * (z_near + z_far), (z_far - z_near) ** 2 / 12.0
     depth = float(meas.depth[index])
     if not isfinite(depth):
-        size = _size_range(rig, meas, index, size_sigma_relative)
-        if size is None:
-            return SeedDepth(span_mean, sqrt(span_var), False)
-        z_size, size_var = size
-        gain = span_var / (span_var + size_var)
-        return SeedDepth(span_mean + gain * (z_size - span_mean), sqrt((1.0 - gain) * span_var), False)
+        return SeedDepth(span_mean, sqrt(span_var), False)
     z = depth + rig.radius / float(np.linalg.norm(ray_cam))
     sigma = float(meas.depth_sigma[index])
     if bleed_rate <= 0.0:
@@ -260,19 +247,6 @@ def seed_depth(
     mean = (1.0 - w) * z + w * span_mean
     var = (1.0 - w) * sigma**2 + w * span_var + w * (1.0 - w) * (z - span_mean) ** 2
     return SeedDepth(mean, sqrt(var), w < SEED_BLEED_DOUBT)
-
-
-def _size_range(
-    rig: PinholeRig, meas: Measurements, index: int, sigma_relative: float | None
-) -> tuple[float, float] | None:
-    """(range of the centre from the box's smaller side, its variance), or None without one."""
-    if sigma_relative is None or meas.box_min is None:
-        return None
-    side = float(meas.box_min[index])
-    if not (isfinite(side) and side > 0.0):
-        return None
-    z = 0.5 * (rig.fx + rig.fy) * 2.0 * rig.radius / side
-    return z, (sigma_relative * z) ** 2
 
 
 def initial_hypothesis(

@@ -311,7 +311,7 @@ def _follow_all(
 
 def _seed(context: OnlineContext, meas: Measurements, index: int, frame: int, t: float) -> _Tentative:
     rig, surfaces, options = context.rig, context.surfaces, context.options
-    seed = seed_depth(rig, surfaces, meas, index, options.depth_bleed_rate, options.size_range_sigma_relative)
+    seed = seed_depth(rig, surfaces, meas, index, options.depth_bleed_rate)
     start = initial_hypothesis(rig, surfaces, meas, index, options, seed)
     hypothesis = _Tentative(x=start.x, P=start.P, t=t)
     observation = _observation(meas, index, seed.measured, float("nan"))
