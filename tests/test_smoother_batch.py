@@ -247,40 +247,45 @@ def test_one_ball_per_frame_gives_shared_frames_to_the_track_the_detector_believ
     assert [(int(s.frame[0]), int(s.frame[-1])) for s in kept] == [(35, 42), (43, 80)]
 
 
+def _settled_problem(scenario: str, seed: int):
+    """(shot, context, segment, problem) of the longest track batch smoothing leaves on a
+    simulated case, its accepted detections and depths as the problem's measurements."""
+    import fmograph.smoother.batch as batch
+    from fmograph.smoother.options import SmootherOptions
+    from fmograph.smoother.setup import prepare_measurements
+
+    shot, detections, _ = simulated_case(scenario, seed)
+    options = SmootherOptions()
+    ctx = batch._Context(
+        prepare_measurements(detections, shot.scene, options), shot.scene, options,
+        batch.scene_surfaces(shot.scene),
+    )  # fmt: skip
+    track = smooth_batch(detections, shot.scene)
+    longest = max(np.unique(track.track_id), key=lambda i: np.sum(track.track_id == i))
+    rows = track.track_id == longest
+    segment = FilteredSegment(
+        frame=track.frame[rows], t=track.t[rows],
+        state=np.column_stack([track.position[rows], track.velocity[rows]]),
+        covariance=track.covariance[rows],
+        association=np.full(int(rows.sum()), -1), depth_used=np.zeros(int(rows.sum()), bool),
+        bounce_plane=np.full(int(rows.sum()), -1),
+    )  # fmt: skip
+    index = np.flatnonzero((ctx.meas.frame >= segment.frame[0]) & (ctx.meas.frame <= segment.frame[-1]))
+    accepted = track.verdicts.accepted[ctx.meas.row[index]]
+    association = segment.association.copy()
+    association[ctx.meas.frame[index[accepted]] - segment.frame[0]] = index[accepted]
+    depth = np.zeros(association.shape, bool)
+    depth[association >= 0] = np.isfinite(ctx.meas.depth[association[association >= 0]])
+    return shot, ctx, segment, batch._problem(ctx, segment, association, depth)
+
+
 def test_prune_hits_takes_out_a_hit_the_flight_does_not_need_and_keeps_a_real_one() -> None:
     """A spurious hit put into a good solution of a hit-free flight is removed; a rally's true
     racquet hit survives the same test."""
     import fmograph.smoother.batch as batch
     from fmograph.smoother.graph import HIT, solve_segment
-    from fmograph.smoother.options import SmootherOptions
-    from fmograph.smoother.setup import prepare_measurements
 
-    def solved(scenario: str, seed: int):
-        shot, detections, _ = simulated_case(scenario, seed)
-        options = SmootherOptions()
-        ctx = batch._Context(
-            prepare_measurements(detections, shot.scene, options), shot.scene, options,
-            batch.scene_surfaces(shot.scene),
-        )
-        track = smooth_batch(detections, shot.scene)
-        longest = max(np.unique(track.track_id), key=lambda i: np.sum(track.track_id == i))
-        rows = track.track_id == longest
-        segment = FilteredSegment(
-            frame=track.frame[rows], t=track.t[rows],
-            state=np.column_stack([track.position[rows], track.velocity[rows]]),
-            covariance=track.covariance[rows],
-            association=np.full(int(rows.sum()), -1), depth_used=np.zeros(int(rows.sum()), bool),
-            bounce_plane=np.full(int(rows.sum()), -1),
-        )
-        index = np.flatnonzero((ctx.meas.frame >= segment.frame[0]) & (ctx.meas.frame <= segment.frame[-1]))
-        accepted = track.verdicts.accepted[ctx.meas.row[index]]
-        association = segment.association.copy()
-        association[ctx.meas.frame[index[accepted]] - segment.frame[0]] = index[accepted]
-        depth = np.zeros(association.shape, bool)
-        depth[association >= 0] = np.isfinite(ctx.meas.depth[association[association >= 0]])
-        problem = batch._problem(ctx, segment, association, depth)
-        return shot, ctx, segment, problem
-
+    solved = _settled_problem
     shot, ctx, segment, problem = solved("1", 0)
     kinds = np.zeros(len(segment.t) - 1, dtype=int)
     kinds[len(kinds) // 2] = HIT
@@ -447,3 +452,25 @@ def test_the_track_reports_covariances_scaled_by_the_variance_factor(corner_shot
     np.testing.assert_array_equal(scaled.verdicts.accepted, raw.verdicts.accepted)
     ratio = scaled.covariance[:, 0, 0] / raw.covariance[:, 0, 0]
     assert np.allclose(ratio, ratio[0]) and abs(ratio[0] - 1.0) > 0.05  # one factor, not 1 here
+
+
+def test_a_hit_placed_an_interval_late_is_moved_to_where_it_happened() -> None:
+    """Each of a rally's racquet hits put one interval after the one it happened in (its first
+    state after the hit then lies on the old flight) goes back to its own interval."""
+    import fmograph.smoother.batch as batch
+    from fmograph.smoother.graph import HIT, solve_segment
+
+    shot, _, segment, problem = _settled_problem("rally", 0)
+    true_hits = [e.t for e in shot.flight.events if e.plane == "hit" and segment.t[0] < e.t < segment.t[-2]]
+    assert true_hits
+    intervals = [int(np.searchsorted(segment.t, t_hit)) - 1 for t_hit in true_hits]
+    kinds = np.zeros(len(segment.t) - 1, dtype=int)
+    kinds[np.array(intervals) + 1] = HIT
+    late = solve_segment(problem, segment.state, kinds, with_covariance=False)
+    shifted = batch._shift_hits(problem, late)
+    assert np.flatnonzero(shifted.kinds == HIT).tolist() == intervals
+    # Where the hits already are, nothing moves.
+    kinds = np.zeros(len(segment.t) - 1, dtype=int)
+    kinds[intervals] = HIT
+    placed = solve_segment(problem, segment.state, kinds, with_covariance=False)
+    assert np.flatnonzero(batch._shift_hits(problem, placed).kinds == HIT).tolist() == intervals

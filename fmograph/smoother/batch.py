@@ -470,6 +470,8 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
         if np.any(plan.kinds == HIT):
             robust = _with_hits(robust_problem, robust, plan)
     robust = _pruned(ctx, robust_problem, robust)
+    if np.any(robust.kinds == HIT):
+        robust = _with_hits(robust_problem, robust, _shift_hits(robust_problem, robust))
     repaired = _repair_depth_runs(ctx, robust_problem, segment, robust, association)
     repaired = _repair_by_contacts(ctx, robust_problem, repaired, contacts)
     if repaired is not robust:
@@ -1579,6 +1581,43 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan
             blocked[max(0, interval - HIT_SEPARATION) : interval + HIT_SEPARATION + 1] = True
         else:
             blocked[peak] = True
+    return plan
+
+
+def _shift_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan:
+    """Move each hit to the neighbouring interval where the local window explains the data
+    better (same parameter count, so the lower cost decides; no penalty).
+
+    A hit is placed by its candidate's peak, by a junction's gap or by the search before the
+    hits around it settled; one interval late, the ball's first detections after it lie on the
+    wrong flight, and the re-association drops them.
+    """
+    plan = _HitPlan.start(solution)
+    kinds = plan.kinds
+    kinds[kinds == BOUNCE] = 0
+    for hit in np.flatnonzero(kinds == HIT):
+        a, b, local = _trial_window(problem, hit, hit)
+        if local is None:
+            continue
+        current = solve_segment(
+            local, plan.states[a : b + 1], kinds[a:b], initial_planes=plan.planes[a:b], with_covariance=False
+        )
+        best, best_interval = current, hit
+        for interval in (hit - 1, hit + 1):
+            if interval < a or interval >= b or kinds[interval] == HIT:
+                continue
+            trial_kinds = kinds[a:b].copy()
+            trial_kinds[hit - a], trial_kinds[interval - a] = 0, HIT
+            trial_planes = current.planes.copy()
+            trial_planes[interval - a] = NO_PLANE
+            trial = solve_segment(
+                local, current.states, trial_kinds, initial_planes=trial_planes, with_covariance=False
+            )
+            if trial.chi2 < best.chi2:
+                best, best_interval = trial, interval
+        if best_interval != hit:
+            kinds[hit] = 0
+            plan.splice(a, best)
     return plan
 
 
