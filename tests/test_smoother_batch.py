@@ -110,10 +110,10 @@ def test_depths_read_behind_the_ball_are_dropped_sooner_than_depths_in_front() -
 
 
 def test_verdict_reasons_agree_with_acceptance() -> None:
-    """An empty reason means accepted, and every accepted row has one (or depth_only): in rally
-    seed 0 the final scoring took two detections the track then left out (taking them made it
-    worse), which were reported with an empty reason but not accepted."""
-    shot, detections, _ = simulated_case("rally", 0)
+    """An empty reason means accepted, and every accepted row has one (or depth_only): in
+    scenario 1 seed 2 the final scoring takes a detection the track then leaves out (taking it
+    made the track worse), once reported with an empty reason but not accepted."""
+    shot, detections, _ = simulated_case("1", 2)
     verdicts = smooth_batch(detections, shot.scene).verdicts
     reason = np.asarray(verdicts.reason)
     np.testing.assert_array_equal(reason == "", verdicts.accepted & ~(reason == "depth_only"))
