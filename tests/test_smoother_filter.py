@@ -96,7 +96,8 @@ def test_a_seed_depth_at_the_plane_behind_is_weighed_as_a_possible_bleed() -> No
 
 def test_a_track_starts_on_the_ball_not_on_a_distractor_seeded_beside_it() -> None:
     # Seeded first, the distractor's hypothesis would take the ball's next detections from the
-    # ball's own (both broad, one frame old): the frame's candidates go to the closer one.
+    # ball's own (both broad, one frame old): the frame's candidates go to the one the detector
+    # believes.
     _, _, detections, is_ball = distractor_at_the_start()
     segments = _segments(detections, distractor_at_the_start()[0])
     first = segments[0]

@@ -112,16 +112,22 @@ def test_a_depth_is_a_bleed_where_the_two_component_posterior_says_so() -> None:
 
 
 def test_assign_nearest_gives_a_candidate_to_the_closest_hypothesis_of_equal_standing() -> None:
+    equal = np.array([1, 1]), np.array([0.5, 0.5])
     # One candidate, two hypotheses of one frame each: the second predicted it far better.
-    assert gating.assign_nearest(np.array([[3.0], [0.2]]), np.array([1, 1]), 9.0).tolist() == [-1, 0]
+    assert gating.assign_nearest(np.array([[3.0], [0.2]]), *equal, 9.0).tolist() == [-1, 0]
     # Each takes its own nearest when they differ; outside the gate nothing is taken.
     distance2 = np.array([[0.5, 4.0, 50.0], [0.1, 3.0, 60.0]])
-    assert gating.assign_nearest(distance2, np.array([2, 2]), 9.0).tolist() == [1, 0]
-    assert gating.assign_nearest(np.array([[20.0, 30.0]]), np.array([1]), 9.0).tolist() == [-1]
+    assert gating.assign_nearest(distance2, *equal, 9.0).tolist() == [1, 0]
+    far = np.array([[20.0, 30.0]])
+    assert gating.assign_nearest(far, np.array([1]), np.array([0.5]), 9.0).tolist() == [-1]
 
 
-def test_assign_nearest_lets_a_hypothesis_that_followed_the_ball_keep_it() -> None:
+def test_assign_nearest_ranks_by_standing_then_the_detectors_belief() -> None:
     # A seed one frame old is broad, so near everything; the one with three detections keeps its own.
     distance2 = np.array([[2.5, 40.0], [0.1, 0.3]])
-    assert gating.assign_nearest(distance2, np.array([3, 1]), 9.0).tolist() == [0, 1]
-    assert gating.assign_nearest(np.zeros((0, 2)), np.zeros(0), 9.0).tolist() == []
+    assert gating.assign_nearest(distance2, np.array([3, 1]), np.array([0.5, 0.5]), 9.0).tolist() == [0, 1]
+    # Two seeds: the one on a box the detector believes is the ball takes the detection, even
+    # where a faint blob just ahead of the ball lies nearer its next position.
+    ahead = np.array([[1.0], [0.2]])
+    assert gating.assign_nearest(ahead, np.array([1, 1]), np.array([0.8, 0.06]), 9.0).tolist() == [0, -1]
+    assert gating.assign_nearest(np.zeros((0, 2)), np.zeros(0), np.zeros(0), 9.0).tolist() == []

@@ -455,6 +455,7 @@ def _follow_all(
         assign_nearest(
             np.array([innov.pixel_distance2 for innov in innovations]),
             np.array([hyp.hits_in_last(options.confirm_window) for hyp in hypotheses]),
+            np.array([hyp.confidence_in_last(options.confirm_window, meas.conf) for hyp in hypotheses]),
             options.gate_pixel,
         )
         if free.size and hypotheses

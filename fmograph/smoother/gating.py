@@ -196,25 +196,34 @@ def bleed_more_likely(
         return (behind > 0.0) & (span > 0.0) & (bleed > ball)
 
 
-def assign_nearest(distance2: np.ndarray, seniority: np.ndarray, gate: float) -> np.ndarray:
+def assign_nearest(
+    distance2: np.ndarray, seniority: np.ndarray, confidence: np.ndarray, gate: float
+) -> np.ndarray:
     """Each hypothesis' candidate (−1: none) from their (H, C) squared distances: hypotheses of
-    higher ``seniority`` (H,) first (the detections each has taken lately), and within a rank
-    the closest pairs inside the gate first; each candidate to one hypothesis at most.
+    higher ``seniority`` (H,: the detections each has taken lately) first, among equals the one
+    whose detections the detector believes more (``confidence``, H,: their mean), then the
+    closest pairs inside the gate; each candidate to one hypothesis at most.
 
     Hypotheses that each took the nearest free candidate in list order let the first take the
-    ball's detection even where another of the same standing predicted it far better: a
-    tentative seeded on a distractor beside the ball then took the ball's next detections, and
-    the one seeded on the ball itself, left without them, died — the track started at the
-    distractor with a velocity that bridged the two.  By distance alone, though, a seed one
-    frame old (broad, so near everything) would take every detection from the hypothesis that
-    has followed the ball for frames, and none would ever be confirmed.
+    ball's detection: a tentative seeded on a distractor listed before the ball took the ball's
+    next detections, and the one seeded on the ball, left without them, died — the track began
+    at the distractor with a velocity that bridged the two.  Distance alone cannot rank seeds
+    (their velocity is unknown: a blob just ahead of the ball is nearer its next position than
+    the ball itself), and by distance a seed one frame old, broad, would take every detection
+    from the hypothesis that has followed the ball for frames.
     """
     distance2 = np.asarray(distance2, dtype=float)
     chosen = np.full(distance2.shape[0], -1, dtype=int)
     if distance2.size == 0:
         return chosen
     rows, cols = np.nonzero(distance2 <= gate)
-    order = np.lexsort((distance2[rows, cols], -np.asarray(seniority, dtype=float)[rows]))
+    order = np.lexsort(
+        (
+            distance2[rows, cols],
+            -np.asarray(confidence, dtype=float)[rows],
+            -np.asarray(seniority, dtype=float)[rows],
+        )
+    )
     taken = np.zeros(distance2.shape[1], dtype=bool)
     for row, col in zip(rows[order].tolist(), cols[order].tolist(), strict=True):
         if chosen[row] < 0 and not taken[col]:

@@ -292,6 +292,7 @@ def _follow_all(
         assign_nearest(
             np.array([innov.pixel_distance2 for innov in innovations]),
             np.array([h.hits_in_last(options.confirm_window) for h in hypotheses]),
+            np.array([h.confidence_in_last(options.confirm_window) for h in hypotheses]),
             options.gate_pixel,
         )
         if free.size and hypotheses
