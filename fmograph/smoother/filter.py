@@ -330,9 +330,7 @@ def run_filter(
         t_prev = t
         used = np.zeros(candidates.size, dtype=bool)
         if track is not None:
-            local = _follow(track, candidates, used, frame, t, meas, model, rig, surfaces, options)
-            if local >= 0:
-                used[local] = True
+            _follow_all([track], candidates, used, frame, t, meas, model, rig, surfaces, options)
         # Tentative hypotheses run beside the track on the candidates it did not take: after a
         # racquet hit the track loses the ball, and one of them picks it up.
         _follow_all(tentatives, candidates, used, frame, t, meas, model, rig, surfaces, options)
@@ -396,37 +394,6 @@ def run_filter(
     return [s for s in segments if np.sum(s.association >= 0) >= 2]
 
 
-def _follow(
-    hyp: _Hypothesis,
-    candidates: np.ndarray,
-    used: np.ndarray,
-    frame: int,
-    t: float,
-    meas: Measurements,
-    model: BallisticModel,
-    rig: PinholeRig,
-    surfaces: Surfaces,
-    options: SmootherOptions,
-) -> int:
-    """Predict a hypothesis to ``t``, take the nearest free candidate inside the gate, record.
-
-    Returns the local index of the candidate taken, or −1.
-    """
-    hyp.x, hyp.P, plane = predict(model, surfaces, hyp.x, hyp.P, t - hyp.t, options)
-    hyp.t = t
-    taken, used_depth = -1, False
-    free = np.flatnonzero(~used)
-    if free.size:
-        innov = candidate_innovations(rig, hyp.x, hyp.P, meas, candidates[free])
-        inside = innov.pixel_distance2 <= options.gate_pixel
-        if np.any(inside):
-            k = int(np.argmin(np.where(inside, innov.pixel_distance2, np.inf)))
-            hyp.x, hyp.P, used_depth = kalman_step(hyp.x, hyp.P, meas, innov, k, options.gate_depth)
-            taken = int(free[k])
-    hyp.record(frame, t, int(candidates[taken]) if taken >= 0 else -1, used_depth, plane)
-    return taken
-
-
 def _follow_all(
     hypotheses: list[_Hypothesis],
     candidates: np.ndarray,
@@ -438,9 +405,10 @@ def _follow_all(
     rig: PinholeRig,
     surfaces: Surfaces,
     options: SmootherOptions,
-) -> None:
-    """:func:`_follow` for several hypotheses at once, the free candidates shared out by
-    :func:`gating.assign_nearest`; ``used`` marks the candidates taken."""
+) -> list[int]:
+    """Predict hypotheses to ``t``, share the free candidates out among them inside the gate
+    (:func:`gating.assign_nearest`; one hypothesis takes its nearest), update and record each:
+    the local index each took (−1: none); ``used`` marks them."""
     planes = []
     for hyp in hypotheses:
         hyp.x, hyp.P, plane = predict(model, surfaces, hyp.x, hyp.P, t - hyp.t, options)
@@ -461,6 +429,7 @@ def _follow_all(
         if free.size and hypotheses
         else np.full(len(hypotheses), -1)
     )
+    taken_all = []
     for hyp, plane, innov, k in zip(hypotheses, planes, innovations, choice.tolist(), strict=True):
         taken, used_depth = -1, False
         if k >= 0:
@@ -468,6 +437,8 @@ def _follow_all(
             taken = int(free[k])
             used[taken] = True
         hyp.record(frame, t, int(candidates[taken]) if taken >= 0 else -1, used_depth, plane)
+        taken_all.append(taken)
+    return taken_all
 
 
 def _trim_leading_misses(hyp: _Hypothesis) -> None:
