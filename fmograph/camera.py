@@ -11,7 +11,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from fmograph.model import Camera, Scene
+from fmograph.model import Camera, Scene, in_box
 
 
 def project(scene: Scene, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -132,6 +132,6 @@ def first_plane_depth(
         hit = (approach < 0) & (reach > 0)
         if extent is not None:
             point = translation + np.where(hit, reach, 0.0)[..., None] * rays
-            hit &= np.all((point >= extent[0]) & (point <= extent[1]), axis=-1)
+            hit &= in_box(point, extent)
         depth = np.where(hit & (reach < depth), reach, depth)
     return np.where(np.isfinite(depth), depth, np.nan)

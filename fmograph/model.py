@@ -32,6 +32,11 @@ TrackStatus = Literal["observed", "filled", "forecast"]
 TRACK_STATUSES: tuple[str, ...] = ("observed", "filled", "forecast")
 
 
+def in_box(points: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """Whether points (…, 3) lie in the axis-aligned box ``[lower, upper]`` (2, 3), edges included."""
+    return np.all((points >= box[0]) & (points <= box[1]), axis=-1)
+
+
 def _frozen_array(values: object, dtype: type = float, shape: tuple[int, ...] | None = None) -> np.ndarray:
     array = np.array(values, dtype=dtype)
     if shape is not None and array.shape != shape:
@@ -129,7 +134,7 @@ class Plane:
         points = np.asarray(points, dtype=float)
         if self.extent is None:
             return np.ones(points.shape[:-1], dtype=bool)
-        return np.all((points >= self.extent[0]) & (points <= self.extent[1]), axis=-1)
+        return in_box(points, self.extent)
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """Distance of points (…, 3) from the plane, positive inside the volume."""

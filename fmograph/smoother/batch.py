@@ -1566,13 +1566,7 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan
         for interval in range(peak - 2, peak + 2):
             if interval < a or interval >= b or kinds[interval] == HIT:
                 continue
-            trial_kinds = kinds[a:b].copy()
-            trial_kinds[interval - a] = HIT
-            trial_planes = base.planes.copy()
-            trial_planes[interval - a] = NO_PLANE
-            trial = solve_segment(
-                local, base.states, trial_kinds, initial_planes=trial_planes, with_covariance=False
-            )
+            trial = _solved_with_hit(local, base, kinds[a:b], interval - a)
             if best is None or trial.chi2 < best.chi2:
                 best = trial
         if best is not None and base.chi2 - best.chi2 > penalty:
@@ -1603,22 +1597,30 @@ def _shift_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan:
             local, plan.states[a : b + 1], kinds[a:b], initial_planes=plan.planes[a:b], with_covariance=False
         )
         best, best_interval = current, hit
+        without = kinds[a:b].copy()
+        without[hit - a] = 0
         for interval in (hit - 1, hit + 1):
             if interval < a or interval >= b or kinds[interval] == HIT:
                 continue
-            trial_kinds = kinds[a:b].copy()
-            trial_kinds[hit - a], trial_kinds[interval - a] = 0, HIT
-            trial_planes = current.planes.copy()
-            trial_planes[interval - a] = NO_PLANE
-            trial = solve_segment(
-                local, current.states, trial_kinds, initial_planes=trial_planes, with_covariance=False
-            )
+            trial = _solved_with_hit(local, current, without, interval - a)
             if trial.chi2 < best.chi2:
                 best, best_interval = trial, interval
         if best_interval != hit:
             kinds[hit] = 0
             plan.splice(a, best)
     return plan
+
+
+def _solved_with_hit(
+    local: SegmentProblem, start: SegmentSolution, kinds: np.ndarray, interval: int
+) -> SegmentSolution:
+    """The window ``local`` solved from ``start`` with its interval kinds ``kinds`` and a hit at
+    ``interval`` (window-relative)."""
+    trial_kinds = kinds.copy()
+    trial_kinds[interval] = HIT
+    trial_planes = start.planes.copy()
+    trial_planes[interval] = NO_PLANE
+    return solve_segment(local, start.states, trial_kinds, initial_planes=trial_planes, with_covariance=False)
 
 
 def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Context) -> _HitPlan:
