@@ -26,6 +26,7 @@ from fmograph.smoother.gating import NO_BACKGROUND_DEPTH, bleed_more_likely, can
 from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, flight_pieces, solve_segment
 from fmograph.smoother.launch import LAUNCH_STATES, fitted_state, launch_velocity
 from fmograph.smoother.options import SmootherOptions
+from fmograph.smoother.plausibility import hovering
 from fmograph.smoother.reverse import propagated_back, reverse_filter
 from fmograph.smoother.setup import (
     Measurements,
@@ -127,6 +128,7 @@ def smooth_batch(
     if oracle is not None:
         reason[~np.asarray(oracle.inliers, dtype=bool)] = "oracle_outlier"
 
+    gravity = float(np.linalg.norm(scene.gravity))
     parts: list[Track] = []
     bounces: list[BounceEvent] = []
     restitution: dict[str, float] = {}
@@ -139,26 +141,35 @@ def smooth_batch(
         distance[rows] = np.sqrt(result.candidate_distance2)
         reason[rows] = result.candidate_reason
         chosen = association >= 0
+        # Where the track hovers it followed something that is not a flying ball: those frames go.
+        kept = ~hovering(segment.t, sol.states[:, :3], gravity, scene.planes, scene.ball.radius)
+        if np.count_nonzero(chosen & kept) < options.confirm_hits:
+            kept[:] = False
+        reason[meas.row[association[chosen & ~kept]]] = "not_ballistic"
+        chosen &= kept
         accepted[meas.row[association[chosen]]] = True
         depth_accepted[meas.row[association[chosen & depth_used]]] = True
-        frames = segment.frame
-        status = np.where(chosen, "observed", "filled").astype(object)
+        if not kept.any():
+            continue
+        frames = segment.frame[kept]
+        status = np.where(chosen[kept], "observed", "filled").astype(object)
         parts.append(
             Track(
                 frame=frames,
-                t=segment.t,
-                position=sol.states[:, :3],
-                velocity=sol.states[:, 3:],
-                covariance=sol.variance_factor * sol.covariances,
+                t=segment.t[kept],
+                position=sol.states[kept, :3],
+                velocity=sol.states[kept, 3:],
+                covariance=sol.variance_factor * sol.covariances[kept],
                 status=status,
                 track_id=np.full(frames.shape, track_id),
             )
         )
         events = _bounce_events(ctx, sol, segment.t, track_id)
-        bounces.extend(events)
+        frame_of_event = np.clip(np.searchsorted(segment.t, [e.t for e in events]), 0, kept.size - 1)
+        bounces.extend(e for e, row in zip(events, frame_of_event, strict=True) if kept[row])
         for plane in np.unique(sol.planes[sol.kinds == BOUNCE]):
             restitution[ctx.surfaces.names[plane]] = float(sol.surface[plane, 0])
-        if forecast > 0:
+        if forecast > 0 and kept[-1]:
             fc = forecast_states(
                 replace(model, drag=sol.drag),
                 replace(ctx.surfaces, restitution=sol.surface[:, 0], friction=sol.surface[:, 1]),
