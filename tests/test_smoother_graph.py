@@ -11,8 +11,9 @@ from filterpy.kalman import rts_smoother
 from factors.bounce import ContactPlane, contact_time, propagate_bounce
 from factors.measurement import PinholeRig, pixel_depth_residual, predict_pixel_depth
 from factors.motion import BallisticModel
+from factors.residuals import hit_residual
 from fmograph.smoother.filter import Surfaces
-from fmograph.smoother.graph import BOUNCE, HIT, MOTION, SegmentProblem, solve_segment
+from fmograph.smoother.graph import BOUNCE, HIT, MOTION, SegmentProblem, hit_sigma, solve_segment
 from fmograph.smoother.options import SmootherOptions
 
 RIG = PinholeRig(
@@ -425,3 +426,26 @@ def test_the_final_solve_lifts_each_flight_piece_up_to_a_cap(max_pieces: int, li
         assert before[0, 2] > 0.1 and after[0, 2] > 0.1
     else:
         assert np.all(final.lift == 0.0)
+
+
+def test_hit_sigma_is_the_spread_of_a_hit_at_an_unknown_moment() -> None:
+    # A ball at constant velocity is hit at a moment uniform in the interval; hit_residual's
+    # spread over those moments is what hit_sigma adds to the configured σ.
+    rng = np.random.default_rng(3)
+    dt = 1.0 / 60.0
+    before, after = np.array([12.0, -3.0, 1.0]), np.array([-25.0, 8.0, 6.0])
+    moments = rng.uniform(0.0, dt, 20000)
+    start = np.zeros((moments.size, 6))
+    start[:, 3:] = before
+    end = np.empty_like(start)
+    end[:, :3] = moments[:, None] * before + (dt - moments)[:, None] * after
+    end[:, 3:] = after
+    residual, _, _ = hit_residual(start, end, np.full(moments.size, dt))
+    # The residual lies along the jump; its σ there is hit_sigma's (isotropic: looser across).
+    jump = (after - before) / np.linalg.norm(after - before)
+    assert np.allclose(residual - np.outer(residual @ jump, jump), 0.0, atol=1e-12)
+    spread = float(np.std(residual @ jump))
+    predicted = float(hit_sigma(before, after, np.array(dt), SmootherOptions(hit_position_sigma=0.0)))
+    assert spread == pytest.approx(predicted, rel=0.03)
+    # The configured σ adds in quadrature; no jump leaves it alone.
+    assert hit_sigma(before, before, np.array(dt), SmootherOptions())[()] == pytest.approx(0.05)

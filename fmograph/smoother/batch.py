@@ -515,8 +515,9 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
 
 def _final_solve(problem: SegmentProblem, solution: SegmentSolution) -> SegmentSolution:
     """The track re-solved once its detections, hits and contacts are settled, with each flight
-    piece's spin lift a variable (``options.lift_sigma``) and the process noise of a flight
-    whose spin is modelled (``options.final_accel_psd``); the bounce schedule may still follow.
+    piece's spin lift a variable (``options.lift_sigma``), the process noise of a flight
+    whose spin is modelled (``options.final_accel_psd``) and each hit's σ covering its unknown
+    moment (``SegmentProblem.hit_timing``); the bounce schedule may still follow.
 
     The settling passes keep the configured ``accel_psd``, which covers the spin as noise: the
     gates and the basin a track converges to need the looser model (with the lift in every pass,
@@ -525,7 +526,7 @@ def _final_solve(problem: SegmentProblem, solution: SegmentSolution) -> SegmentS
     at the settled track, where both are safe.
     """
     options = problem.options
-    if options.lift_sigma is None and options.final_accel_psd is None:
+    if options.lift_sigma is None and options.final_accel_psd is None and not np.any(solution.kinds == HIT):
         return solution
     model = problem.model
     if options.final_accel_psd is not None:
@@ -534,7 +535,7 @@ def _final_solve(problem: SegmentProblem, solution: SegmentSolution) -> SegmentS
     pieces = flight_pieces(solution.kinds, lift_sigma, options.lift_min_intervals)
     if pieces.size and int(pieces.max()) + 1 > options.lift_max_pieces:
         lift_sigma = None  # the lifts are dense border columns: O(K·pieces) memory
-    final = replace(problem, model=model, lift_sigma=lift_sigma)
+    final = replace(problem, model=model, lift_sigma=lift_sigma, hit_timing=True)
     kinds = np.where(solution.kinds == HIT, HIT, 0)
     return solve_segment(final, solution.states, kinds, initial_planes=solution.planes)
 

@@ -62,6 +62,11 @@ class SegmentProblem:
     lift_sigma: float | None = None
     """Prior σ (1/s) of each flight piece's lift vector (:func:`flight_pieces`); None: no lift
     variables.  The batch sets it for a track's final solve (``options.lift_sigma``)."""
+    hit_timing: bool = False
+    """Hit intervals' position σ covers the hit's unknown moment (:func:`hit_sigma`); the batch
+    sets it for a track's final solve only: while hits are searched and pruned a σ that grows
+    with the velocity jump would make large jumps cheap (a depthless stretch then keeps hits
+    standing in for bounces)."""
 
 
 @dataclass
@@ -150,6 +155,20 @@ def _interval_whitening(
     w_pp = 1.0 / l_pp
     w_vv = 1.0 / l_vv
     return w_pp, -l_vp * w_pp * w_vv, w_vv
+
+
+def hit_sigma(
+    velocity_before: np.ndarray, velocity_after: np.ndarray, dt: np.ndarray, options: SmootherOptions
+) -> np.ndarray:
+    """(N,) position σ of hit intervals: the configured σ and the hit's unknown moment.
+
+    ``hit_residual`` puts the velocity change at the interval's middle; a change Δv at a moment
+    uniform in the interval leaves a residual uniform within ±½·dt·|Δv|, whose σ is
+    dt·|Δv|/√12 (a 40 m/s racquet hit at 60 fps: 19 cm).  Evaluated at the linearisation point,
+    as the bounce's velocity noise is.
+    """
+    jump = np.linalg.norm(np.asarray(velocity_after) - np.asarray(velocity_before), axis=-1)
+    return np.sqrt(options.hit_position_sigma**2 + (np.asarray(dt) * jump) ** 2 / 12.0)
 
 
 def _whiten(w: tuple[np.ndarray, np.ndarray, np.ndarray], J: np.ndarray) -> np.ndarray:
@@ -258,10 +277,12 @@ def linearise(
     hits = np.flatnonzero(kinds == HIT)
     if hits.size:
         res, J_i, J_j = hit_residual(states[hits], states[hits + 1], dt[hits])
-        sigma = problem.options.hit_position_sigma
+        sigma = np.full((hits.size, 1, 1), problem.options.hit_position_sigma)
+        if problem.hit_timing:
+            sigma[:, 0, 0] = hit_sigma(states[hits, 3:], states[hits + 1, 3:], dt[hits], problem.options)
         pair_A_i[hits, :3] = J_i / sigma
         pair_A_j[hits, :3] = J_j / sigma
-        pair_b[hits, :3] = res / sigma
+        pair_b[hits, :3] = res / sigma[:, :, 0]
     w_pp, w_vp, w_vv = _interval_whitening(problem, states, dt, kinds)
     w_pp[hits], w_vp[hits], w_vv[hits] = 1.0, 0.0, 1.0
     whitening = (w_pp, w_vp, w_vv)
