@@ -228,7 +228,13 @@ def main(argv: list[str] | None = None) -> int:
             def med(attr: str, rows: list[RunResult] = rows) -> float:
                 return float(np.nanmedian([getattr(r, attr) for r in rows]))
 
-            fc = np.nanmedian(np.array([r.forecast_cm for r in rows]), axis=0)
+            forecasts = np.array([r.forecast_cm for r in rows])
+            # ca_rts makes no forecasts: its columns stay NaN (without numpy's all-NaN warning).
+            fc = (
+                np.nanmedian(forecasts, axis=0)
+                if np.isfinite(forecasts).any()
+                else np.full(forecasts.shape[1], np.nan)
+            )
             m = {
                 k: med(k)
                 for k in (

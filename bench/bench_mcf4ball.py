@@ -18,7 +18,6 @@ scored in its own pixels.  Per camera and mode (batch, online lagged 0.5 s):
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -100,8 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     if not Path(args.folder, "bag.csv").is_file():
-        print(f"no mcf4ball recording at {args.folder}: nothing to measure", file=sys.stderr)
-        return 1
+        print(f"skipped: no mcf4ball recording at {args.folder}")
+        return 0
     cameras = [int(c) for c in args.cameras.split(",") if c.strip()]
     jobs = [(args.folder, camera, mode, args.gap) for camera in cameras for mode in MODES]
     with ProcessPoolExecutor(args.workers) as pool:

@@ -31,6 +31,7 @@ BENCHES: list[tuple[str, list[str], list[str]]] = [
     ("bench_track.py", [], ["--repeats", "1", "--scenarios", "rally"]),
     ("bench_track_accuracy.py", [], ["--seeds", "0", "--scenarios", "1"]),
     ("bench_dask.py", [], []),
+    ("bench_mcf4ball.py", [], ["--cameras", "2"]),
     (
         "compare.py",
         ["--out", "bench/results"],
