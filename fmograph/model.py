@@ -307,7 +307,8 @@ class DetectionVerdicts:
     measurement under the predicted covariance (NaN where not computed);
     ``reason`` is ``""`` for accepted rows, else e.g. ``"gate"``, ``"other_candidate"``,
     ``"undone"`` (inside the batch track's gates, left out because taking it made the track worse),
-    ``"depth_only"`` (pixel kept, depth dropped), ``"outside_track"``.
+    ``"depth_only"`` (pixel kept, depth dropped), ``"not_ballistic"`` (followed by a batch track
+    where it hovered, :mod:`fmograph.smoother.plausibility`), ``"outside_track"``.
     """
 
     accepted: np.ndarray
