@@ -55,6 +55,7 @@ from fmograph.smoother.filter import (
 from fmograph.smoother.forecast import Forecast
 from fmograph.smoother.gating import CandidateInnovations, assign_nearest, candidate_innovations, kalman_step
 from fmograph.smoother.online_forecast import FastForecaster
+from fmograph.smoother.online_hover import HoverWatch, StillSpots
 from fmograph.smoother.online_window import (
     HistoryStep,
     Observation,
@@ -76,12 +77,13 @@ from fmograph.smoother.setup import (
 OnlineOutput = Literal["lagged", "filtered"]
 ONLINE_OUTPUTS: tuple[str, ...] = ("lagged", "filtered")
 
-ACCEPTED, GATED, OTHER_CANDIDATE, DEPTH_ONLY, OUTSIDE_TRACK = (
+ACCEPTED, GATED, OTHER_CANDIDATE, DEPTH_ONLY, OUTSIDE_TRACK, NOT_BALLISTIC = (
     "",
     "gate",
     "other_candidate",
     "depth_only",
     "outside_track",
+    "not_ballistic",
 )
 # A tentative hypothesis is dropped this long after its last detection (as in the batch filter).
 TENTATIVE_PATIENCE = 0.1
@@ -124,6 +126,10 @@ class Estimate:
     gated out, "outside_track" = no confirmed track to test it against).
     ``bounces``: bounce decisions inside the window, still revisable; the final ones arrive as
     ``StateEstimate.bounce`` of the lagged states (:attr:`final_bounces`).
+    ``withdrawn``: (track, frame, candidate) of detections an earlier update accepted for a track
+    found hovering now (:mod:`online_hover`): the track ended, its states not yet output are
+    dropped, and those detections count as ``"not_ballistic"``; its filtered estimates at those
+    frames, already returned, are to be disregarded.
     """
 
     frame: int
@@ -137,6 +143,7 @@ class Estimate:
     reasons: tuple[str, ...]
     bounces: tuple[BounceEvent, ...] = ()
     backfill: tuple[StateEstimate, ...] = ()
+    withdrawn: tuple[tuple[int, int, int], ...] = ()
     _forecaster: _Forecaster | None = field(default=None, repr=False, compare=False)
 
     @property
@@ -339,6 +346,13 @@ class _Gating:
         self.mahalanobis = self.mahalanobis.copy()
         self.mahalanobis[index] = observation.mahalanobis
 
+    def withdraw(self, reason: str) -> None:
+        """The chosen candidate is not accepted after all (its track ended on it)."""
+        if self.chosen >= 0:
+            self.accepted = np.zeros_like(self.accepted)
+            self.reasons[self.chosen] = reason
+            self.chosen, self.depth_used = -1, False
+
     @staticmethod
     def untested(count: int) -> _Gating:
         return _Gating(np.full(count, np.nan), np.zeros(count, dtype=bool), [OUTSIDE_TRACK] * count)
@@ -393,8 +407,14 @@ class OnlineSmoother:
         self._lost_track = False
         self._shadow: _Shadow | None = None
         self._clear_drop_run = 0  # clear depths the track dropped in a row
+        self._hover = HoverWatch(float(np.linalg.norm(scene.gravity)), scene.planes, scene.ball.radius)
+        self._hovering = False
+        self._still_spots = StillSpots()
+        self._withdrawn: list[tuple[int, int, int]] = []
         self.lost_states = 0
         """States of windows GTSAM failed to update (never output); 0 in every test so far."""
+        self.hovering_states = 0
+        """States of tracks found hovering (never output as lagged states)."""
 
     @property
     def track(self) -> int:
@@ -445,6 +465,9 @@ class OnlineSmoother:
                 self._fail_window()
             if gating.chosen >= 0:
                 used[gating.chosen] = True
+            if self._window is not None and self._hovering:
+                self._drop_hovering_track(t)
+                gating.withdraw(NOT_BALLISTIC)
             if self._window is not None:
                 self._follow_shadow(frame, t, meas, gating)
                 shadow = self._shadow  # a shadow that left the room is already forgotten
@@ -486,6 +509,12 @@ class OnlineSmoother:
             and self.context.possible(h.x, new=True)
         ]
         fresh = ~used
+        if self._still_spots and count:
+            still = self._still_spots.inside(meas.uv, meas.pixel_sigma, t) & fresh
+            for index in np.flatnonzero(still):
+                if gating.reasons[index] == OUTSIDE_TRACK:
+                    gating.reasons[index] = NOT_BALLISTIC
+            fresh &= ~still
         if self._window is not None and gating.chosen >= 0:
             # Beside a track that took a detection: only candidates the detector is far surer of.
             fresh &= meas.conf >= TAKEOVER_CONFIDENCE_RATIO * track_confidence
@@ -535,8 +564,12 @@ class OnlineSmoother:
             return gating  # the track ends in this frame: no state for it
         self._recent_confidence.append(observation.conf if observation is not None else None)
         window.add_frame(frame, t, plane, initial, observation)
-        if not self.context.possible(window.newest()[0]):
+        newest = window.newest()[0]
+        if not self.context.possible(newest):
             self._lost_track = True  # outside the room or at the camera: not the ball any more
+        if observation is not None:
+            u, v = meas.uv[observation.candidate]
+            self._hovering = self._hover.note(t, newest, float(u), float(v))
         return gating
 
     def _fail_window(self) -> None:
@@ -550,6 +583,19 @@ class OnlineSmoother:
     def _forget_shadow(self) -> None:
         self._shadow = None
         self._clear_drop_run = 0
+
+    def _drop_hovering_track(self, t: float) -> None:
+        """The track hovers: it ends without output, and its blob's pixel becomes a still spot."""
+        window = self._window
+        assert window is not None
+        self._withdrawn.extend((window.track, f, c) for f, c in window.unreleased_detections())
+        self.hovering_states += window.unreleased
+        self._still_spots.add(*self._hover.last_pixel, t)
+        self._window = None
+        self._lost_track = False
+        self._hovering = False
+        self._hover.reset()
+        self._forget_shadow()
 
     def _follow_shadow(self, frame: int, t: float, meas: Measurements, gating: _Gating) -> None:
         """Seed, follow and score the shadow hypothesis of a track that keeps dropping depths."""
@@ -609,6 +655,8 @@ class OnlineSmoother:
             return self._estimate(frame, t, gating, lagged)
         self._track_count += 1
         self._window = window
+        self._hover.reset()
+        self._hovering = False
         self._recent_confidence.clear()
         for step in steps[-self.options.confirm_window :]:
             self._recent_confidence.append(step.observation.conf if step.observation is not None else None)
@@ -666,8 +714,13 @@ class OnlineSmoother:
             reasons=tuple(gating.reasons),
             bounces=bounces,
             backfill=backfill,
+            withdrawn=self._take_withdrawn(),
             _forecaster=self._forecaster,
         )
+
+    def _take_withdrawn(self) -> tuple[tuple[int, int, int], ...]:
+        withdrawn, self._withdrawn = tuple(self._withdrawn), []
+        return withdrawn
 
 
 # ---------------------------------------------------------------------------------------------
@@ -735,6 +788,7 @@ class _Recorder:
         self.row_of: dict[tuple[int, int], int] = {}  # (frame, candidate) → detection row
         self.mahalanobis = np.full(rows, np.nan)
         self.reason = np.full(rows, OUTSIDE_TRACK, dtype=object)
+        self.withdrawn: set[tuple[int, int, int]] = set()  # (track, frame, candidate) of hovering tracks
 
     def add(self, estimate: Estimate, rows: np.ndarray) -> None:
         for candidate, row in enumerate(rows):
@@ -748,6 +802,12 @@ class _Recorder:
         else:
             self.states.extend(estimate.lagged_states)
         self.bounces.extend(estimate.final_bounces)
+        if estimate.withdrawn:
+            self.withdrawn.update(estimate.withdrawn)
+            # Filtered rows already taken for a track that turned out to hover go (lagged ones
+            # never came: the track's unreleased states were dropped).
+            gone = {(track, frame) for track, frame, _ in estimate.withdrawn}
+            self.states = [s for s in self.states if (s.track, s.frame) not in gone]
 
     def add_final(self, remaining: list[StateEstimate]) -> None:
         if self.output == "lagged":
@@ -770,6 +830,10 @@ class _Recorder:
             if reason[row] not in (ACCEPTED, DEPTH_ONLY):
                 reason[row] = ACCEPTED  # a tentative hypothesis' detection, accepted at confirmation
         reason[~accepted & np.isin(reason, [ACCEPTED, DEPTH_ONLY])] = OUTSIDE_TRACK
+        for _, frame, candidate in self.withdrawn:
+            row = self.row_of[(frame, candidate)]
+            if not accepted[row]:
+                reason[row] = NOT_BALLISTIC
         return DetectionVerdicts(accepted, mahalanobis, depth_accepted, reason)
 
     def track(self, smoother: OnlineSmoother, forecast: float) -> Track:

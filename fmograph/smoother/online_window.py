@@ -348,7 +348,13 @@ class TrackWindow:
     @property
     def unreleased(self) -> int:
         """States not output yet (lost if the window fails)."""
-        return len(self._pending)
+        return len(self._pending) + len(self._early)
+
+    def unreleased_detections(self) -> list[tuple[int, int]]:
+        """(frame, candidate) of the detections taken by states not output yet."""
+        early = [(s.frame, s.candidate) for s in self._early if s.candidate >= 0]
+        pending = [(r.frame, r.observation.candidate) for r in self._pending if r.observation is not None]
+        return early + pending
 
     @property
     def key_count(self) -> int:

@@ -31,6 +31,11 @@ REST_MARGIN = 0.05
 """m: a ball whose surface is this close to a scene plane may be resting or rolling on it."""
 
 
+def hover_span(gravity: float, seconds: float = HOVER_SECONDS) -> float:
+    """The diagonal (m) under which a window's positions hover: a third of g·T²/8."""
+    return HOVER_SPAN_FRACTION * abs(gravity) * seconds**2 / 8.0
+
+
 def hovering(
     t: np.ndarray,
     position: np.ndarray,
@@ -49,7 +54,7 @@ def hovering(
     out = np.zeros(count, dtype=bool)
     if count < 2 or not t[-1] - t[0] >= seconds:
         return out
-    span = HOVER_SPAN_FRACTION * abs(gravity) * seconds**2 / 8.0
+    span = hover_span(gravity, seconds)
     resting = np.zeros(count, dtype=bool)
     for plane in planes:
         gap = plane.signed_distance(position) - radius
