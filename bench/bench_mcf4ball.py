@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from fmograph.api import smooth
-from fmograph.camera import distort_pixels, project
+from fmograph.camera import image_pixels
 from fmograph.model import Detections, Scene, Track
 from fmograph.real2d import load_multicam_2d
 
@@ -33,13 +33,6 @@ DEFAULT_FOLDER = Path(__file__).resolve().parents[1].parent / "shared/data/real/
 MODES = ("batch", "online")
 PHASES = (0.0, 0.5)
 NEAR_PX = 10.0
-
-
-def image_points(scene: Scene, positions: np.ndarray) -> np.ndarray:
-    """World points (N, 3) → distorted image pixels (N, 2), as the detector saw them."""
-    u, v, _ = project(scene, positions)
-    u, v = distort_pixels(scene.camera, u, v)
-    return np.stack([u, v], axis=1)
 
 
 def held_out_errors(track: Track, scene: Scene, held: Detections) -> tuple[np.ndarray, int]:
@@ -51,7 +44,8 @@ def held_out_errors(track: Track, scene: Scene, held: Detections) -> tuple[np.nd
     found = np.array([r >= 0 for r in rows], dtype=bool)
     if not found.any():
         return np.zeros(0), len(rows)
-    points = image_points(scene, track.position[[r for r in rows if r >= 0]])
+    u, v, _ = image_pixels(scene, track.position[[r for r in rows if r >= 0]])
+    points = np.stack([u, v], axis=1)
     seen = np.stack([held.u[found], held.v[found]], axis=1)
     return np.linalg.norm(points - seen, axis=1), int(np.sum(~found))
 

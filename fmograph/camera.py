@@ -76,6 +76,13 @@ def distort_pixels(camera: Camera, u: np.ndarray, v: np.ndarray) -> tuple[np.nda
     return image[:, 0], image[:, 1]
 
 
+def image_pixels(scene: Scene, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World points (N, 3) → the pixels u, v a real (distorted) frame shows them at, and camera z-depth."""
+    u, v, z = project(scene, points_world)
+    u, v = distort_pixels(scene.camera, u, v)
+    return np.asarray(u, float), np.asarray(v, float), np.asarray(z, float)
+
+
 def undistort_pixels(camera: Camera, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distorted image pixels → pinhole pixels (what every estimator in fmograph uses)."""
     if not camera.has_distortion:

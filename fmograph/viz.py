@@ -28,6 +28,7 @@ if "inline" not in os.environ.get("MPLBACKEND", ""):
 import matplotlib.pyplot as plt
 import numpy as np
 
+from fmograph.camera import image_pixels
 from fmograph.errors import InputError
 from fmograph.io.atomic import atomic_path
 from fmograph.model import BounceEvent, Scene, Track, Truth
@@ -283,15 +284,6 @@ class VideoSummary:
     live_forecast_skipped: str = ""
 
 
-def _pixels(scene: Scene, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Image pixels as the (possibly distorted) frames show them, and the camera z-depth."""
-    from fmograph.camera import distort_pixels, project
-
-    u, v, z = project(scene, np.atleast_2d(points))
-    u, v = distort_pixels(scene.camera, u, v)
-    return np.asarray(u, float), np.asarray(v, float), np.asarray(z, float)
-
-
 def _radius_px(scene: Scene, covariance: np.ndarray, depth: np.ndarray, sigmas: float = 2.0) -> np.ndarray:
     """An n-σ circle's radius (px) for position covariances (N, 3, 3) at camera depths (N,)."""
     largest = np.sqrt(np.maximum(np.linalg.eigvalsh(covariance)[:, -1], 0.0))
@@ -382,7 +374,7 @@ def _draw_trail(image: np.ndarray, scene: Scene, track: Track, estimated: np.nda
         if rows.size < 2:
             continue
         rows = rows[np.argsort(track.frame[rows])]
-        u, v, z = _pixels(scene, track.position[rows])
+        u, v, z = image_pixels(scene, track.position[rows])
         ok = np.isfinite(u) & np.isfinite(v) & (z > 0)
         points = np.round(np.column_stack([u[ok], v[ok]])).astype(np.int32)
         if points.shape[0] >= 2:
@@ -400,7 +392,7 @@ def _draw_points(
 
     from fmograph.camera import apparent_radius_px
 
-    u, v, z = _pixels(scene, track.position[rows])
+    u, v, z = image_pixels(scene, track.position[rows])
     sigma_px = _radius_px(scene, track.position_covariance[rows], z)
     ball_px = np.asarray(apparent_radius_px(scene, z), float)
     for i in range(rows.size):
@@ -419,7 +411,7 @@ def _draw_cone(image: np.ndarray, scene: Scene, track: Track, row: int, cone: Tr
     if len(cone) == 0:
         return False
     positions = np.concatenate([track.position[row : row + 1], cone.position])
-    u, v, z = _pixels(scene, positions)
+    u, v, z = image_pixels(scene, positions)
     ok = np.isfinite(u) & np.isfinite(v) & (z > 0)
     if ok.sum() < 2:
         return False

@@ -35,7 +35,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from fmograph.camera import distort_pixels, project, surface_depth
+from fmograph.camera import image_pixels, surface_depth
 from fmograph.errors import InputError
 from fmograph.io.csvtable import write_csv_table
 from fmograph.io.scene import write_scene
@@ -439,8 +439,7 @@ def _exposure_samples(
 def _render_row(
     scene: Scene, index: int, t: float, centre: np.ndarray, frame: RenderedFrame, subframes: int
 ) -> dict[str, Any]:
-    u, v, z = project(scene, centre[None, :])
-    u, v = distort_pixels(scene.camera, u, v)
+    u, v, z = image_pixels(scene, centre[None, :])
     ahead = bool(z[0] > NEAR_PLANE)
     ball = frame.ball
     return {
