@@ -35,15 +35,18 @@ class HoverWatch:
     gravity: float
     planes: Sequence[Plane]
     radius: float
-    _trace: deque[tuple[float, np.ndarray, float, float]] = field(default_factory=deque)
+    last_pixel: tuple[float, float] = (float("nan"), float("nan"))
+    """The pixel of the detection noted last (where a hovering track leaves its still spot)."""
+    _trace: deque[tuple[float, np.ndarray]] = field(default_factory=deque)
 
     def reset(self) -> None:
         self._trace.clear()
 
     def note(self, t: float, position: np.ndarray, u: float, v: float) -> bool:
         """Add the track's position at a detection (pixel u, v); whether the track now hovers."""
+        self.last_pixel = (u, v)
         trace = self._trace
-        trace.append((t, np.asarray(position, dtype=float)[:3].copy(), u, v))
+        trace.append((t, np.asarray(position, dtype=float)[:3].copy()))
         while len(trace) > 2 and t - trace[1][0] >= HOVER_SECONDS:
             trace.popleft()
         if t - trace[0][0] < HOVER_SECONDS:
@@ -55,11 +58,6 @@ class HoverWatch:
         times = np.array([entry[0] for entry in trace])
         positions = np.array([entry[1] for entry in trace])
         return bool(hovering(times, positions, self.gravity, self.planes, self.radius)[-1])
-
-    @property
-    def last_pixel(self) -> tuple[float, float]:
-        _, _, u, v = self._trace[-1]
-        return u, v
 
 
 @dataclass
@@ -76,8 +74,8 @@ class StillSpots:
         fall in are refreshed, spots unseen for ``SPOT_PATIENCE`` forgotten."""
         self._spots = [spot for spot in self._spots if t - spot[2] <= SPOT_PATIENCE]
         out = np.zeros(uv.shape[0], dtype=bool)
+        reach = SPOT_SIGMAS * pixel_sigma + SPOT_MARGIN_PX
         for spot in self._spots:
-            reach = SPOT_SIGMAS * pixel_sigma + SPOT_MARGIN_PX
             near = np.hypot(uv[:, 0] - spot[0], uv[:, 1] - spot[1]) <= reach
             if near.any():
                 spot[2] = t
