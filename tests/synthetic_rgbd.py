@@ -135,3 +135,51 @@ def plane_depth(
     depth = depth + rng.normal(0.0, depth_noise, depth.shape).astype(np.float32) * depth**2 / 16.0
     depth[rng.random(depth.shape) < holes] = np.nan
     return depth.astype(np.float32)
+
+
+def ball_before_player_clip(
+    n_frames: int = 60,
+    *,
+    seed: int = 0,
+    colour: tuple[float, float, float] = (40.0, 40.0, 200.0),
+    speed_px: float = 2.5,
+    radius_px: float = 2.5,
+    sway_px: float = 40.0,
+    noise: float = 2.0,
+) -> Clip:
+    """A slow ball (flying away from the camera) in front of a player who sways across the same pixels.
+
+    The player, a textured block with arms, swings left and right over ``sway_px``
+    every 24 frames, so the pixels it covers keep changing within the background's
+    key-frame window (its median there is part player, part wall).  No depth: a
+    ball this small and far gets none from a stereo camera.
+    """
+    scene = small_scene()
+    cam = scene.camera
+    rng = np.random.default_rng(seed)
+    background = textured_background(cam.height, cam.width, rng).astype(np.float32)
+    player = np.zeros((200, 90, 3), np.float32)
+    player[:] = (160.0, 70.0, 50.0)
+    player[::12] = (120.0, 50.0, 40.0)  # folds of the shirt
+    player += 12.0 * cv2.resize(rng.normal(size=(25, 12, 3)).astype(np.float32), (90, 200))
+    player_top, player_left = 100, 260
+    frames_t = np.arange(n_frames, dtype=float)
+    ball_u = 280.0 + speed_px * frames_t * 0.8
+    ball_v = 150.0 + speed_px * frames_t * 0.6
+    rows, cols = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float32) + 0.5
+    frames, depths = [], []
+    for i in range(n_frames):
+        image = background.copy()
+        shift = round(sway_px * 0.5 * (1.0 - np.cos(2.0 * np.pi * i / 24.0)))
+        left = player_left + shift
+        image[player_top : player_top + 200, left : left + 90] = player
+        arm = 30 + round(25 * np.sin(2.0 * np.pi * i / 24.0))  # a swinging forearm
+        cv2.line(image, (left + 90, player_top + 60), (left + 90 + arm, player_top + 110), (150, 170, 190), 7)
+        distance = np.hypot(cols - ball_u[i], rows - ball_v[i])
+        alpha = np.clip(radius_px + 0.5 - distance, 0.0, 1.0)[..., None]
+        image = image * (1 - alpha) + np.array(colour, np.float32) * alpha
+        image += rng.normal(0, noise, image.shape).astype(np.float32)
+        frames.append(np.clip(image, 0, 255).astype(np.uint8))
+        depths.append(np.full((cam.height, cam.width), np.nan, np.float32))
+    radius = np.full(n_frames, radius_px)
+    return Clip(frames, depths, ball_u, ball_v, radius, np.full(n_frames, 9.0), scene)

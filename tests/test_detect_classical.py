@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from synthetic_rgbd import ball_clip, small_scene, textured_background
+from synthetic_rgbd import ball_before_player_clip, ball_clip, small_scene, textured_background
 
 from fmograph.camera import surface_depth
 from fmograph.depth import sample_depth
@@ -16,6 +16,7 @@ from fmograph.detect.classical import (
     _median_network,
     _search_boxes,
     _strongest_blobs,
+    _three_frame_difference,
     temporal_median,
 )
 from fmograph.model import Detections
@@ -246,3 +247,51 @@ def test_options_scale_and_penalties_can_be_turned_off() -> None:
     detections = ClassicalDetector(options).detect(frames_of(clip), scene=clip.scene)
     recall, _, error = score(detections, clip)
     assert recall >= 0.9 and error < 1.0
+
+
+def test_three_frame_difference_keeps_the_ball_and_drops_a_moving_edge() -> None:
+    """A player's edge sweeping right matches the frame after it; a ball new to its place matches nothing."""
+    height, width = 40, 60
+    wall, shirt = (200, 200, 200), (60, 40, 160)
+
+    def player_at(edge: int) -> np.ndarray:
+        image = np.full((height, width, 3), wall, np.uint8)
+        image[:, :edge] = shirt
+        return image
+
+    before, now, after = player_at(20), player_at(24), player_at(28)
+    now[10:13, 10:13] = (30, 30, 220)  # the ball, on the player
+    median_background = player_at(10)  # part player, part wall: a player keeps crossing here
+    difference = cv2.absdiff(now, median_background).max(axis=2)
+    unreliable = np.ones((height, width), bool)
+    unreliable[:, 50:] = False
+    three_frame = _three_frame_difference(
+        now, difference, [before, after], unreliable, np.s_[0:height, 0:50]
+    )  # fmt: skip
+    placed = three_frame.placed((height, width))
+    assert placed[11, 11] == 60  # the ball differs from all three, least from the shirt (220 − 160)
+    assert placed[:, 20:24].max() == 0  # the edge's sweep matches the frame after
+    assert difference[:, 10:24].min() > 100  # while the median background sees the player there
+    assert placed[:, 50:].max() == 0  # reliable pixels are left to the median background
+
+
+def test_ball_in_front_of_a_moving_player_is_found() -> None:
+    """Near a swaying player's edge the ball merges into the player's change; the three-frame search
+    finds it."""
+    clip = ball_before_player_clip(seed=1)
+    on_player = range(2, 41)  # frames with both neighbours, the ball over the player
+
+    def recall_on_player(options: ClassicalOptions) -> tuple[float, float]:
+        detections = ClassicalDetector(options).detect(frames_of(clip, with_depth=False), scene=clip.scene)
+        confident = detections.subset(detections.conf >= 0.3)
+        hits = sum(
+            bool(np.any(np.hypot(confident.u[confident.frame == i] - clip.u[i],
+                                 confident.v[confident.frame == i] - clip.v[i]) <= 3.0))
+            for i in on_player
+        )  # fmt: skip
+        return hits / len(on_player), score(detections, clip)[1]
+
+    recall, precision = recall_on_player(ClassicalOptions())
+    recall_without, precision_without = recall_on_player(ClassicalOptions(three_frame_blobs=0))
+    assert recall >= 0.7 and recall >= recall_without + 0.12, (recall, recall_without)
+    assert precision >= precision_without - 0.05, (precision, precision_without)

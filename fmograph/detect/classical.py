@@ -14,7 +14,13 @@
    the frames ``motion_gap`` before and after stand in as the background.
 2. **Search** — pixels whose largest channel difference exceeds the threshold
    are grouped into connected blobs on the search image (their outer contours'
-   boxes).
+   boxes).  Where a player keeps crossing, a ball in front of them merges into
+   the player's own change; there a *three-frame* difference (the smallest of the
+   changes from the median background and from the frames ``motion_gap`` before
+   and after) also searches: a player's moving edge matches one of the three, the
+   ball, gone from its place in both neighbours, matches none.  Its strongest
+   ``three_frame_blobs`` blobs are refined on that difference alone, cut at half
+   their peak.
 3. **Refine** at full resolution in a box around each blob, with hysteresis
    (seeded by pixels above the threshold) so a faint streak keeps its ends; the
    pieces of a broken streak rejoin only if each has such a core, so noise specks
@@ -88,6 +94,7 @@ class ClassicalOptions:
     min_fill: float = 0.35  # the blob must fill this much of its stadium (tiny blobs are ragged)
     max_candidates: int = 5
     max_blobs: int = 40  # search blobs refined per frame, the largest first
+    three_frame_blobs: int = 3  # three-frame search blobs refined per frame, the strongest first
     blobs_per_region: int = 3  # full-resolution blobs scored per refined region
     motion_gap: int = 2  # frames before/after that stand in for an unreliable background
     motion_threshold: float = 36.0  # the threshold there (grey levels)
@@ -154,26 +161,42 @@ class ClassicalDetector:
         report: DetectionReport,
     ) -> list[Candidate]:
         options = self.options
-        _, threshold, difference, _ = stream.small_difference(model, small)
-        mask = (difference > threshold).astype(np.uint8)
-        mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))  # join the fragments of a faint streak
-        blobs = _search_boxes(mask)
-        if blobs.shape[0] > options.max_blobs:
-            report.reject("max_blobs", blobs.shape[0] - options.max_blobs)
-            blobs = blobs[np.argsort(-blobs[:, 4], kind="stable")[: options.max_blobs]]
+        search = stream.small_difference(model, small)
+        searches = [(search.difference, search.threshold, 0, 0, False)]
+        if search.three_frame is not None:
+            moving = search.three_frame
+            searches.append((moving.difference, search.threshold[moving.box], moving.left, moving.top, True))
         scale = stream.scale
         candidates: list[Candidate] = []
-        for x, y, w, h, _ in blobs:
-            if max(w, h) * scale > stream.max_extent_px:
-                report.reject("size")
-                continue
-            margin = max(3, int(0.5 * max(w, h))) * scale
-            box = (x * scale - margin, y * scale - margin, (x + w) * scale + margin, (y + h) * scale + margin)
-            for candidate, reason in self._refine(frame, box, model, stream, scene):
-                if candidate is None:
-                    report.reject(reason)
-                else:
-                    candidates.append(candidate)
+        for difference, threshold, left, top, three_frame in searches:
+            mask = (difference > threshold).astype(np.uint8)
+            mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))  # join the fragments of a faint streak
+            blobs = _search_boxes(mask)
+            limit = options.max_blobs
+            if three_frame:
+                # The ball in front of a player is among the strongest isolated changes there;
+                # the player's own fringes are many, and each region costs a full-resolution median.
+                limit = options.three_frame_blobs
+                peaks = np.array([float(difference[y : y + h, x : x + w].max()) for x, y, w, h, _ in blobs])
+                blobs = blobs[np.argsort(-peaks, kind="stable")]
+            elif blobs.shape[0] > limit:
+                blobs = blobs[np.argsort(-blobs[:, 4], kind="stable")]
+            if blobs.shape[0] > limit:
+                report.reject("max_blobs", blobs.shape[0] - limit)
+                blobs = blobs[:limit]
+            blobs[:, 0] += left
+            blobs[:, 1] += top
+            for x, y, w, h, _ in blobs * scale:
+                if max(w, h) > stream.max_extent_px:
+                    report.reject("size")
+                    continue
+                margin = max(3 * scale, int(0.5 * max(w, h) / scale) * scale)
+                box = (x - margin, y - margin, x + w + margin, y + h + margin)
+                for candidate, reason in self._refine(frame, box, model, stream, scene, three_frame):
+                    if candidate is None:
+                        report.reject(reason)
+                    else:
+                        candidates.append(candidate)
         candidates, duplicates = suppress_duplicates(candidates)
         if duplicates:
             report.reject("duplicate", duplicates)
@@ -280,18 +303,33 @@ class ClassicalDetector:
         model: _BackgroundModel,
         stream: _BackgroundStream,
         scene: Scene | None,
+        three_frame: bool = False,
     ) -> list[tuple[Candidate | None, str]]:
-        """Candidates (or rejection reasons) for the strongest blobs of a full-resolution region."""
+        """Candidates (or rejection reasons) for the strongest blobs of a full-resolution region.
+
+        ``three_frame``: the region came from the three-frame search (module docstring,
+        step 2), and only its three-frame difference is looked at.
+        """
         height, width = frame.rgb.shape[:2]
         x0, y0 = max(box[0], 0), max(box[1], 0)
         x1, y1 = min(box[2], width), min(box[3], height)
         if x1 - x0 < 2 or y1 - y0 < 2:
             return [(None, "size")]
-        background, high, difference, moving = stream.full_difference(model, frame.rgb, x0, y0, x1, y1)
+        region = stream.full_difference(model, frame.rgb, x0, y0, x1, y1, three_frame)
+        background, difference = region.background, region.difference
+        high, moving = region.threshold, region.unreliable
+        relative_low = 0.25
+        if three_frame:
+            if region.three_frame is None:
+                return [(None, "contrast")]
+            difference = region.three_frame.placed(difference.shape)
+            # Beside a ball in front of a moving player the three-frame difference keeps a
+            # fringe of the player's motion; the ball's half maximum is its own edge.
+            relative_low = 0.5
         difference = difference.astype(np.float32)
         # Several blobs per region: the low-resolution search may merge the ball with a
         # nearby player into one region, while at full resolution they are apart.
-        blobs = _strongest_blobs(difference, high, self.options.blobs_per_region)
+        blobs = _strongest_blobs(difference, high, self.options.blobs_per_region, relative_low)
         if not blobs:
             return [(None, "contrast")]
         return [
@@ -396,14 +434,14 @@ def _search_boxes(mask: np.ndarray) -> np.ndarray:
 
 
 def _strongest_blobs(
-    difference: np.ndarray, high: np.ndarray, limit: int
+    difference: np.ndarray, high: np.ndarray, limit: int, relative_low: float = 0.25
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Rows and columns of up to ``limit`` hysteresis blobs, strongest first, fragments rejoined.
 
     Seeds are the connected groups above ``high``; each grows over the pixels
-    above the low threshold: half of ``high``, but at least a quarter of its own
-    peak, because video compression rings around a contrasty ball and those
-    ripples would otherwise join and shapelessly widen it.  A streak that crosses
+    above the low threshold: half of ``high``, but at least ``relative_low`` (a
+    quarter by default) of its own peak, because video compression rings around a
+    contrasty ball and those ripples would otherwise join and shapelessly widen it.  A streak that crosses
     background of the ball's own colour breaks into pieces; closing the mask with
     a disc about the ball's width rejoins them (labels only: the moments still use
     the pixels that actually differ).
@@ -426,7 +464,7 @@ def _strongest_blobs(
         seed = (int(peak[0]), int(peak[1]))
         if taken[seed]:
             continue  # a fragment of a blob already grown
-        low = np.maximum(0.5 * high, 0.25 * float(difference[seed]))
+        low = np.maximum(0.5 * high, relative_low * float(difference[seed]))
         mask = (difference > low).astype(np.uint8)
         _, grown = cv2.connectedComponents(mask, connectivity=8)
         rows, cols = np.nonzero(grown == grown[seed])
@@ -511,6 +549,55 @@ def _farthest_surface(depth: np.ndarray, u: float, v: float, size: float) -> flo
     return float(np.percentile(values, 90)) if values.size >= 4 else float("nan")
 
 
+@dataclass(frozen=True)
+class _ThreeFrame:
+    """The three-frame difference over the unreliable pixels' bounding box (its corner at left, top)."""
+
+    difference: np.ndarray  # the smallest change in the unreliable pixels, 0 elsewhere (uint8)
+    left: int
+    top: int
+
+    @property
+    def box(self) -> tuple[slice, slice]:
+        height, width = self.difference.shape
+        return np.s_[self.top : self.top + height, self.left : self.left + width]
+
+    def placed(self, shape: tuple[int, int]) -> np.ndarray:
+        """The difference over a whole image of ``shape`` (0 outside the box)."""
+        placed = np.zeros(shape, self.difference.dtype)
+        placed[self.box] = self.difference
+        return placed
+
+
+@dataclass(frozen=True)
+class _Difference:
+    background: np.ndarray  # the median background; the neighbours' median where unreliable
+    threshold: np.ndarray  # per-pixel threshold, capped where unreliable (float32)
+    difference: np.ndarray  # channel-max |image − background| (uint8)
+    unreliable: np.ndarray | None  # where a player keeps crossing (None: nowhere, or no neighbours)
+    three_frame: _ThreeFrame | None  # the three-frame difference there (None: not asked for, or nowhere)
+
+
+def _three_frame_difference(
+    image: np.ndarray,
+    difference: np.ndarray,
+    neighbours: list[np.ndarray],
+    unreliable: np.ndarray,
+    box: tuple[slice, slice],
+) -> _ThreeFrame:
+    """Per unreliable pixel (all in ``box``), the smallest of its changes from background and neighbours.
+
+    A player's edge that moved since one neighbour still matches the other (an
+    edge sweeps one way), and the median background matches wherever the player
+    has left; a ball that has left its place in both neighbours matches none.
+    """
+    smallest = difference[box].copy()
+    for neighbour in neighbours:
+        smallest = cv2.min(smallest, _channel_max_difference(image[box], neighbour[box]))
+    smallest[~unreliable[box]] = 0
+    return _ThreeFrame(smallest, box[1].start, box[0].start)
+
+
 @dataclass
 class _BackgroundModel:
     keys: tuple[int, ...]  # ordinals of the key frames behind this model
@@ -586,9 +673,14 @@ class _BackgroundStream:
         return [k for k in (self._current - gap, self._current + gap) if k in self._frames]
 
     def _local(
-        self, image: np.ndarray, background: np.ndarray, threshold: np.ndarray, neighbours: list[np.ndarray]
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-        """Background, capped threshold, difference, and where the frames ±motion_gap stood in (or None).
+        self,
+        image: np.ndarray,
+        background: np.ndarray,
+        threshold: np.ndarray,
+        neighbours: list[np.ndarray],
+        three_frame: bool,
+    ) -> _Difference:
+        """Background, capped threshold, difference, where the frames ±motion_gap stood in (or None).
 
         Pixels a player keeps crossing have a huge deviation over the key frames, so
         their median is part player, part wall, and a threshold from that deviation
@@ -597,30 +689,32 @@ class _BackgroundStream:
         show the slowly moving player, not the fast ball), with a capped threshold.
         Elsewhere the median background stays: a ball hanging at its apex would be
         its own background in the neighbours.  Only the box around the unreliable
-        pixels is recomputed (the player covers a small part of the frame).
+        pixels is recomputed (the player covers a small part of the frame).  With
+        ``three_frame``, the three-frame difference there too (module docstring, step 2).
         """
         cap = np.float32(self.options.motion_threshold)
         unreliable = threshold > cap
         threshold = np.minimum(threshold, cap)
         difference = _channel_max_difference(image, background)
         if len(neighbours) < 2:
-            return background, threshold, difference, None
+            return _Difference(background, threshold, difference, None, None)
         left, top, box_width, box_height = cv2.boundingRect(unreliable.view(np.uint8))
         if box_width == 0 or box_height == 0:
-            return background, threshold, difference, None
+            return _Difference(background, threshold, difference, None, None)
         box = np.s_[top : top + box_height, left : left + box_width]
+        moving = None
+        if three_frame:
+            moving = _three_frame_difference(image, difference, neighbours, unreliable, box)
         nearby = temporal_median([neighbours[0][box], neighbours[1][box], background[box]])
         local = background.copy()
         np.copyto(local[box], nearby, where=unreliable[box][..., None])
         difference[box] = _channel_max_difference(image[box], local[box])
-        return local, threshold, difference, unreliable
+        return _Difference(local, threshold, difference, unreliable, moving)
 
-    def small_difference(
-        self, model: _BackgroundModel, small: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-        """Background, per-pixel threshold and difference of the current frame's search image."""
+    def small_difference(self, model: _BackgroundModel, small: np.ndarray) -> _Difference:
+        """Background, per-pixel threshold and differences of the current frame's search image."""
         neighbours = [self._smalls[k] for k in self._neighbours()]
-        return self._local(small, model.small, model.small_threshold, neighbours)
+        return self._local(small, model.small, model.small_threshold, neighbours, three_frame=True)
 
     def _is_key(self, ordinal: int) -> bool:
         return ordinal % self.options.key_stride == 0
@@ -659,15 +753,22 @@ class _BackgroundStream:
         return np.maximum(np.float32(options.threshold_sigmas) * spread, np.float32(floor))
 
     def full_difference(
-        self, model: _BackgroundModel, image: np.ndarray, x0: int, y0: int, x1: int, y1: int
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-        """Median background, per-pixel threshold and difference of a full-resolution region."""
+        self,
+        model: _BackgroundModel,
+        image: np.ndarray,
+        x0: int,
+        y0: int,
+        x1: int,
+        y1: int,
+        three_frame: bool = False,
+    ) -> _Difference:
+        """Median background, per-pixel threshold and difference(s) of a full-resolution region."""
         crops = [np.ascontiguousarray(self._frames[k].rgb[y0:y1, x0:x1]) for k in model.keys]
         background = temporal_median(crops)
         deviation = temporal_median([_channel_max_difference(crop, background) for crop in crops])
         neighbours = [np.ascontiguousarray(self._frames[k].rgb[y0:y1, x0:x1]) for k in self._neighbours()]
         threshold = self._threshold(deviation, model.full_noise)
-        return self._local(image[y0:y1, x0:x1], background, threshold, neighbours)
+        return self._local(image[y0:y1, x0:x1], background, threshold, neighbours, three_frame)
 
     def _evict(self, done: int) -> None:
         # Keep key frames a window back (they feed later medians) and everything not yet served.
