@@ -1666,10 +1666,14 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Contex
         # A flight carried across starts further from its optimum than the hit's own states: it
         # gets the full iteration count.
         converged = _window(problem, a, b)
+        tried: list[np.ndarray] = []
         for forward, bounded in ((True, False), (False, False), (True, True), (False, True)):
             carried = _carried_across(
                 ctx, problem.t, plan.states, kinds, (a, b), hit, (forward, bounded), explained
             )
+            if any(np.array_equal(carried, earlier) for earlier in tried):
+                continue  # no other hit on that side: bounded carries the same flight
+            tried.append(carried)
             other = solve_segment(converged, carried, trial_kinds, with_covariance=False)
             other_cost = _truncated_cost(local, other)
             if other_cost < without_cost:
