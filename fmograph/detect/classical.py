@@ -441,10 +441,10 @@ def _strongest_blobs(
     Seeds are the connected groups above ``high``; each grows over the pixels
     above the low threshold: half of ``high``, but at least ``relative_low`` (a
     quarter by default) of its own peak, because video compression rings around a
-    contrasty ball and those ripples would otherwise join and shapelessly widen it.  A streak that crosses
-    background of the ball's own colour breaks into pieces; closing the mask with
-    a disc about the ball's width rejoins them (labels only: the moments still use
-    the pixels that actually differ).
+    contrasty ball and those ripples would otherwise join and shapelessly widen it.
+    A streak that crosses background of the ball's own colour breaks into pieces;
+    closing the mask with a disc about the ball's width rejoins them (labels only:
+    the moments still use the pixels that actually differ).
     """
     core = (difference > high).astype(np.uint8)
     count, labels = cv2.connectedComponents(core, connectivity=8)
@@ -571,6 +571,8 @@ class _ThreeFrame:
 
 @dataclass(frozen=True)
 class _Difference:
+    """What :meth:`_BackgroundStream._local` finds in an image (the search image or a region)."""
+
     background: np.ndarray  # the median background; the neighbours' median where unreliable
     threshold: np.ndarray  # per-pixel threshold, capped where unreliable (float32)
     difference: np.ndarray  # channel-max |image − background| (uint8)
