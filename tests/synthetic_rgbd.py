@@ -149,7 +149,7 @@ def ball_before_player_clip(
 ) -> Clip:
     """A slow ball (flying away from the camera) in front of a player who sways across the same pixels.
 
-    The player, a textured block with arms, swings left and right over ``sway_px``
+    The player, a textured block with a swinging forearm, sways left and right over ``sway_px``
     every 24 frames, so the pixels it covers keep changing within the background's
     key-frame window (its median there is part player, part wall).  No depth: a
     ball this small and far gets none from a stereo camera.
