@@ -4,8 +4,10 @@ Each scenario's shot (seed ``--seed``) is rendered at 1280×720, 60 frames/s (mp
 16-bit depth PNGs, as a ZED recording would be stored) and run through
 :func:`fmograph.pipeline.track_recording` with the classical detector and the batch smoother,
 writing the track and detections like the CLI does, ``--repeats`` times on ``--threads``
-OpenCV threads (run it under ``taskset -c 0,1`` for a 2-core figure).  The table gives the
-median run's frames/s and the wall time per frame of each stage:
+OpenCV threads (run it under ``taskset -c 0,1`` for a 2-core figure), once per ``--workers``
+count of batch-smoother processes (the CLI's default is the CPUs, at most 4; the track is the
+same for every count).  The table gives the median run's frames/s and the wall time per frame
+of each stage:
 
 * read: waiting for decoded frames (colour video + depth PNGs, decoded ahead on other threads
   unless ``--decode-ahead 0``);
@@ -17,7 +19,7 @@ median run's frames/s and the wall time per frame of each stage:
 A second table times decoding alone (every frame read in order, nothing else), the cost the
 read stage hides behind detection.
 
-    .venv/bin/python bench/bench_track.py [--scenarios rally,3] [--repeats 3] [--decode-ahead 6]
+    .venv/bin/python bench/bench_track.py [--scenarios rally,3] [--repeats 3] [--workers 1,2]
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from fmograph.io.recording import read_recording
 from fmograph.pipeline import TrackResult, track_recording
 from fmograph.sim.render import render_recording
 from fmograph.sim.scenarios import make_scenario
+from fmograph.smoother.parallel import default_workers
 
 STAGES = ("read", "detect", "depth", "smooth", "write")
 TARGET_FPS = 30.0
@@ -64,7 +67,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--decode-ahead", type=int, default=6, help="frames decoded ahead (0: inline)")
     parser.add_argument("--workdir", type=Path, help="keep the rendered recordings here (default: temporary)")
+    parser.add_argument(
+        "--workers",
+        default=f"1,{default_workers()}" if default_workers() > 1 else "1",
+        help="batch-smoother process counts to time, comma-separated (default: 1 and the CLI's default)",
+    )
     args = parser.parse_args(argv)
+    worker_counts = sorted({int(value) for value in args.workers.split(",") if value.strip()})
     cv2.setNumThreads(args.threads)
     scenarios = [name.strip() for name in args.scenarios.split(",") if name.strip()]
     with tempfile.TemporaryDirectory() as temporary:
@@ -77,38 +86,45 @@ def main(argv: list[str] | None = None) -> int:
         load = os.getloadavg()[0]
         print(f"{os.cpu_count()} CPUs, load average {load:.1f} at the start (other work slows it)")
         header = (
-            f"{'scenario':>8} {'frames':>6} {'frames/s':>8}  {'ms/frame:':<9}"
+            f"{'scenario':>8} {'workers':>7} {'frames':>6} {'frames/s':>8}  {'ms/frame:':<9}"
             + "".join(f"{stage:>8}" for stage in STAGES)
             + f"{'total':>8}{'CPU':>8}  target ≥ {TARGET_FPS:.0f}"
         )
         print(header)
         print("-" * len(header))
-        medians: dict[str, dict[str, float]] = {}
+        medians: dict[tuple[str, int], dict[str, float]] = {}
         for scenario, path in paths.items():
-            runs: list[tuple[TrackResult, float]] = []
+            # Worker counts alternate within each repeat, so machine load drifts over them alike.
+            runs: dict[int, list[tuple[TrackResult, float]]] = {count: [] for count in worker_counts}
             for _ in range(args.repeats):
-                with tempfile.TemporaryDirectory() as out:
-                    cpu = time.process_time()  # all threads of this process
-                    target = Path(out) / "track.csv"
-                    result = track_recording(path, out=target, decode_ahead=args.decode_ahead)
-                    runs.append((result, time.process_time() - cpu))
-            run, cpu_seconds = sorted(runs, key=lambda pair: pair[0].seconds["total"])[len(runs) // 2]
-            frames = run.frames
-            per_frame = {name: 1000.0 * value / frames for name, value in run.seconds.items()}
-            per_frame["cpu"] = 1000.0 * cpu_seconds / frames
-            medians[scenario] = per_frame
-            rate = frames / run.seconds["total"]
-            print(
-                f"{scenario:>8} {frames:>6} {rate:>8.1f}  {'':<9}"
-                + "".join(f"{per_frame[stage]:>8.2f}" for stage in STAGES)
-                + f"{per_frame['total']:>8.2f}{per_frame['cpu']:>8.2f}"
-                + f"  {'ok' if rate >= TARGET_FPS else 'below'}"
-            )
+                for count in worker_counts:
+                    with tempfile.TemporaryDirectory() as out:
+                        # The process's CPU time, all threads; worker processes' is not counted.
+                        cpu = time.process_time()
+                        target = Path(out) / "track.csv"
+                        result = track_recording(
+                            path, out=target, decode_ahead=args.decode_ahead, workers=count
+                        )
+                        runs[count].append((result, time.process_time() - cpu))
+            for count in worker_counts:
+                ordered = sorted(runs[count], key=lambda pair: pair[0].seconds["total"])
+                run, cpu_seconds = ordered[len(ordered) // 2]
+                frames = run.frames
+                per_frame = {name: 1000.0 * value / frames for name, value in run.seconds.items()}
+                per_frame["cpu"] = 1000.0 * cpu_seconds / frames
+                medians[scenario, count] = per_frame
+                rate = frames / run.seconds["total"]
+                print(
+                    f"{scenario:>8} {count:>7} {frames:>6} {rate:>8.1f}  {'':<9}"
+                    + "".join(f"{per_frame[stage]:>8.2f}" for stage in STAGES)
+                    + f"{per_frame['total']:>8.2f}{per_frame['cpu']:>8.2f}"
+                    + f"  {'ok' if rate >= TARGET_FPS else 'below'}"
+                )
         print("\nstage shares of the median run's wall time")
-        print(f"{'scenario':>8} " + "".join(f"{stage:>8}" for stage in STAGES))
-        for scenario, per_frame in medians.items():
+        print(f"{'scenario':>8} {'workers':>7} " + "".join(f"{stage:>8}" for stage in STAGES))
+        for (scenario, count), per_frame in medians.items():
             print(
-                f"{scenario:>8} "
+                f"{scenario:>8} {count:>7} "
                 + "".join(f"{100.0 * per_frame[stage] / per_frame['total']:>7.1f}%" for stage in STAGES)
             )
         print("\ndecoding alone (colour video + depth PNGs, in order, one thread), median of the repeats")

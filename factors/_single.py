@@ -228,10 +228,33 @@ def mat3_vec(matrix: Matrix3, column: list[float], start: int) -> list[float]:
     return [(row[0] * x + row[1] * y) + row[2] * z for row in matrix]
 
 
+CONTACT_MEMO_SIZE = 4096
+"""Located contacts remembered (the dict is emptied when full): a solver iteration locates the
+contact of each bounce interval's start state for its schedule, its bounce factor and its
+contact gap, and a rejected step comes back to the same states."""
+_contacts: dict[tuple[float | int, ...], tuple[int, float, bool]] = {}
+
+
 def locate_contact(
     constants: Constants, x: list[float], substep: float, count: int, normal: Vector3, offset: float
 ) -> tuple[int, float, bool]:
-    """(substep index m, offset s in it, whether a real contact exists): ``bounce._locate_contact``."""
+    """(substep index m, offset s in it, whether a real contact exists): ``bounce._locate_contact``.
+
+    A pure function of its floats, so it is remembered (``CONTACT_MEMO_SIZE``).
+    """
+    key = (*constants, *x, substep, count, *normal, offset)
+    known = _contacts.get(key)
+    if known is None:
+        known = _locate_contact(constants, x, substep, count, normal, offset)
+        if len(_contacts) >= CONTACT_MEMO_SIZE:
+            _contacts.clear()
+        _contacts[key] = known
+    return known
+
+
+def _locate_contact(
+    constants: Constants, x: list[float], substep: float, count: int, normal: Vector3, offset: float
+) -> tuple[int, float, bool]:
     nodes = [x]
     for _ in range(count):
         nodes.append(rk4(constants, nodes[-1], substep))

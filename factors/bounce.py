@@ -309,22 +309,47 @@ def contact_gap(
     """
     states, single = as_batch(x, STATE_DIM, "x")
     times = _positive_intervals(dt, states.shape[0])
+    found, contact_ahead = _contact_found(model, states, times, plane)
     gap = np.zeros(states.shape[0])
     jacobian = np.zeros((states.shape[0], STATE_DIM))
-    for count, group in groups_by_substeps(times, model.max_step):
-        rows = np.arange(states.shape[0])[group]
-        *_, found, contact_ahead = _bracket_contact(model, states[rows], times[rows] / count, count, plane)
-        ahead = rows[contact_ahead]
-        behind = rows[~found & ~contact_ahead]
-        gap[behind] = plane.signed_distance(states[behind, :3])
-        jacobian[behind, :3] = plane.normal
-        if ahead.size:
-            end, d_end, _ = model.propagate_with_jacobians(states[ahead], times[ahead])
-            gap[ahead] = plane.signed_distance(end[:, :3])
-            jacobian[ahead] = np.einsum("i,nij->nj", plane.normal, d_end[:, :3, :])
+    ahead = np.flatnonzero(contact_ahead)
+    behind = np.flatnonzero(~found & ~contact_ahead)
+    gap[behind] = plane.signed_distance(states[behind, :3])
+    jacobian[behind, :3] = plane.normal
+    if ahead.size:
+        end, d_end, _ = model.propagate_with_jacobians(states[ahead], times[ahead])
+        gap[ahead] = plane.signed_distance(end[:, :3])
+        jacobian[ahead] = np.einsum("i,nij->nj", plane.normal, d_end[:, :3, :])
     if single:
         return gap[0], jacobian[0]
     return gap, jacobian
+
+
+def _contact_found(
+    model: BallisticModel, states: np.ndarray, times: np.ndarray, plane: ContactPlane
+) -> tuple[np.ndarray, np.ndarray]:
+    """(whether the RK4 path over each row's interval crosses the plane, whether none does while
+    the contact still lies ahead at the end): ``_bracket_contact``'s verdicts, row by row through
+    the remembered ``_single.locate_contact`` for a few rows (the bounce factor on the same
+    interval has located its contact already)."""
+    few = _few_rows(model, states, times)
+    if few is not None:
+        normal, offset = plane._data.normal, plane.offset
+        located = [
+            _single.locate_contact(model._constants, row, step / count, count, normal, offset)
+            for row, step, count in few
+        ]
+        found = np.array([real for _, _, real in located], dtype=bool)
+        # Without a real contact, locate_contact puts an approaching one at the end (offset > 0).
+        ahead = np.array([not real and before > 0.0 for _, before, real in located], dtype=bool)
+        return found, ahead
+    found = np.zeros(states.shape[0], dtype=bool)
+    ahead = np.zeros(states.shape[0], dtype=bool)
+    for count, group in groups_by_substeps(times, model.max_step):
+        rows = np.arange(states.shape[0])[group]
+        substep = times[rows] / count
+        *_, found[rows], ahead[rows] = _bracket_contact(model, states[rows], substep, count, plane)
+    return found, ahead
 
 
 def _few_bounces(

@@ -104,6 +104,7 @@ def smooth(
     options: SmootherOptions | ReferenceParams | None = None,
     lag: float | None = None,
     online_output: Literal["lagged", "filtered"] | None = None,
+    workers: int = 1,
 ) -> Track:
     """Estimate the ball's 3D track (position, velocity, 6×6 covariance per frame) from detections.
 
@@ -115,6 +116,9 @@ def smooth(
       ``online_output="lagged"`` smoothed rows or ``"filtered"`` zero-latency rows).  For a live
       stream use :class:`fmograph.OnlineSmoother` directly.
     * ``"reference"``: the paper's kinematic tracker (baseline; 3×3 constant covariance).
+
+    ``workers`` (batch mode) > 1 spreads the batch smoother's independent trial solves over
+    that many processes (forked, Linux): the same track, sooner.
 
     ``forecast`` appends that many seconds of ``status == "forecast"`` rows after each track;
     ``options`` sets noise levels, gates and track management:
@@ -151,6 +155,10 @@ def smooth(
             extra["lag"] = lag
         if online_output is not None:
             extra["online_output"] = online_output
+    if workers != 1:
+        if mode != "batch":
+            raise ValueError("workers only applies to mode='batch'")
+        extra["workers"] = workers
     return _smooth(detections, scene, mode=mode, forecast=forecast, **extra)
 
 

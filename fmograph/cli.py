@@ -69,6 +69,16 @@ def _positive_seconds(text: str) -> float:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be 1 or more: {text!r}")
+    return value
+
+
 # --- smooth -----------------------------------------------------------------------------------
 
 
@@ -105,7 +115,21 @@ def _add_smooth(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
         choices=("lagged", "filtered"),
         help="which online estimate to write (--mode online)",
     )
+    _add_workers(parser)
     parser.set_defaults(handler=_run_smooth, parser=parser)
+
+
+def _add_workers(parser: argparse.ArgumentParser) -> None:
+    from fmograph.smoother.parallel import default_workers
+
+    parser.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=default_workers(),
+        metavar="N",
+        help="processes for the batch smoother's independent solves (default: the CPUs, at most 4; "
+        "the track does not depend on it)",
+    )
 
 
 def _summary(track_rows: int, statuses: dict[str, int], bounces: int, counts: dict[str, int] | None) -> str:
@@ -138,6 +162,8 @@ def _run_smooth(args: argparse.Namespace) -> int:
     if args.detections == "-" and args.mode == "online":
         return _run_smooth_stream(args, scene, options)
     detections = read_detections(args.detections, fps=scene.camera.fps)
+    if args.mode == "batch":
+        options["workers"] = args.workers
     track = smooth(detections, scene, mode=args.mode, forecast=args.forecast, **options)
     if args.annotate is not None and track.verdicts is None:
         raise InputError(args.annotate, None, None, f"--mode {args.mode} gives no per-detection verdicts")
@@ -363,6 +389,7 @@ def _add_track(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     parser.add_argument("--detections", metavar="PATH", help="detections CSV (default: beside TRACK)")
     parser.add_argument("--forecast", type=_positive_seconds, default=0.0, metavar="SECONDS")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    _add_workers(parser)
     parser.set_defaults(handler=_run_track, parser=parser)
 
 
@@ -381,6 +408,7 @@ def _run_track(args: argparse.Namespace) -> int:
         mode=args.mode,
         forecast=args.forecast,
         progress=not args.no_progress,
+        workers=args.workers,
     )
     skipped = ", ".join(f"{k} {v}" for k, v in sorted(result.skipped.items())) or "none"
     print(

@@ -149,6 +149,7 @@ def track_recording(
     forecast: float = 0.0,
     progress: bool = False,
     decode_ahead: int = 6,
+    workers: int = 1,
 ) -> TrackResult:
     """Detect the ball in every frame of a recording, sample its depth, smooth a 3D track.
 
@@ -156,7 +157,8 @@ def track_recording(
     Writes the track to ``out`` and the detections to ``detections_out`` (default:
     ``detections.csv`` beside ``out``) when ``out`` is given.  ``decode_ahead`` frames are
     decoded on other threads while the detector works (0: decode in the caller's thread).
-    ``TrackResult.seconds`` splits the wall time into stages.
+    ``TrackResult.seconds`` splits the wall time into stages.  ``workers`` > 1: the batch
+    smoother's processes (``fmograph.smooth``'s ``workers``).
 
     >>> result = track_recording("rec/", out="rec/track.csv")     # doctest: +SKIP
     >>> result.track.position.shape                                # doctest: +SKIP
@@ -182,7 +184,8 @@ def track_recording(
     finally:
         source.close()  # stops the decoding threads if the detector gave up early
     detected = time.perf_counter()
-    track = smooth(detections, scene, mode=mode, forecast=forecast)
+    extra = {"workers": workers} if mode == "batch" and workers != 1 else {}
+    track = smooth(detections, scene, mode=mode, forecast=forecast, **extra)
     smoothed = time.perf_counter()
     if out is not None:
         from fmograph.io.detections import write_detections

@@ -155,3 +155,20 @@ def test_usage_errors_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["smooth"]) == 2
     assert main(["--help"]) == 0
     assert "smooth" in capsys.readouterr().out
+
+
+def test_batch_workers_write_the_same_track_and_a_bad_count_exits_2(
+    inputs: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    tracks = []
+    for workers in ("1", "2"):
+        out = tmp_path / f"track_{workers}.csv"
+        base = ["smooth", str(inputs["detections"]), "--scene", str(inputs["scene"]), "--out", str(out)]
+        assert main([*base, "--workers", workers]) == 0
+        tracks.append(out.read_text())
+    assert tracks[0] == tracks[1] and len(tracks[0].splitlines()) > 30
+    capsys.readouterr()
+    bad = tmp_path / "bad.csv"
+    base = ["smooth", str(inputs["detections"]), "--scene", str(inputs["scene"]), "--out", str(bad)]
+    assert main([*base, "--workers", "0"]) == 2
+    assert "--workers" in capsys.readouterr().err and not bad.exists()

@@ -12,6 +12,7 @@ from factors import (
     BallisticModel,
     ContactPlane,
     PinholeRig,
+    _single,
     contact_time,
     motion_residual,
     pixel_depth_residual,
@@ -20,7 +21,7 @@ from factors import (
     propagate_bounce,
     propagate_bounce_with_jacobians,
 )
-from factors.bounce import _locate_contact
+from factors.bounce import _locate_contact, contact_gap
 from factors.gtsam_adapters import motion_factor
 
 RADIUS = 0.028575
@@ -105,6 +106,37 @@ def test_one_row_bounce_and_contact_time_equal_the_batch(drag: float) -> None:
             np.testing.assert_array_equal(contact_time(model, x, dt, plane), tau[row])
             one = propagate_bounce_with_jacobians(model, x[None, :], np.array([dt]), plane, e, mu)
             assert_rows_equal(bounced, tuple(part[0] for part in one), row)
+
+
+@pytest.mark.parametrize("drag", DRAGS)
+def test_one_row_contact_gap_equals_the_batch(drag: float) -> None:
+    """A few rows' contact gap, read from the remembered one-row contacts, is the batched gap:
+    contacts inside the interval, ahead of it and behind it, bit for bit."""
+    rng = np.random.default_rng(29 + int(drag * 1e4))
+    rows = 12
+    for dt in (1 / 60, 0.013, 0.2):
+        model = BallisticModel(random_gravity(rng), drag=drag)
+        plane = ContactPlane(rng.normal(size=3), rng.uniform(-2, 2))
+        states = states_meeting(plane, rng, rows, dt)
+        gap, d_gap = contact_gap(model, states, dt, plane)
+        assert np.any(gap == 0.0) and np.any(gap != 0.0)
+        for start in range(0, rows, 3):
+            few_gap, few_d_gap = contact_gap(model, states[start : start + 3], dt, plane)
+            np.testing.assert_array_equal(few_gap, gap[start : start + 3])
+            np.testing.assert_array_equal(few_d_gap, d_gap[start : start + 3])
+
+
+def test_remembered_contacts_are_the_computed_ones_and_the_memo_stays_bounded(monkeypatch) -> None:
+    rng = np.random.default_rng(3)
+    model = BallisticModel(np.array([0.0, 0.0, -9.81]), drag=0.0194)
+    plane = ContactPlane(np.array([0.0, 0.0, 1.0]), 0.0)
+    monkeypatch.setattr(_single, "CONTACT_MEMO_SIZE", 16)
+    states = states_meeting(plane, rng, 40, 1 / 60)
+    for _ in range(2):  # the second round reads what the first remembered (or recomputes it)
+        for row in states.tolist():
+            args = (model._constants, row, 1 / 60, 1, plane._data.normal, plane.offset)
+            assert _single.locate_contact(*args) == _single._locate_contact(*args)
+            assert len(_single._contacts) <= 16
 
 
 def test_reach_test_skips_only_planes_the_path_cannot_cross() -> None:

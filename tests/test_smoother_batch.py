@@ -13,9 +13,10 @@ from fmograph.metrics import amd_calibrated, position_errors
 from fmograph.model import Detections
 from fmograph.reference import track_reference
 from fmograph.sim.noise import NoiseParams, depth_sigma
-from fmograph.smoother import smooth
+from fmograph.smoother import parallel, smooth
 from fmograph.smoother.batch import Oracle, one_ball_per_frame, smooth_batch
 from fmograph.smoother.filter import FilteredSegment
+from fmograph.smoother.parallel import Pending, fork_available
 
 
 def _ade(track, shot) -> float:
@@ -165,6 +166,32 @@ def test_racquet_hits_are_found(rally_shot) -> None:
     assert hits and found
     near = sum(any(abs(b.t - h) < 0.1 for b in found) for h in hits)
     assert near >= 0.5 * len(hits)
+
+
+@pytest.mark.skipif(not fork_available(), reason="workers are forked on Linux only")
+def test_workers_give_the_same_track_bit_for_bit(rally_shot, monkeypatch) -> None:
+    """The trial solves spread over processes change nothing: the same rows, states, covariances,
+    bounces and verdicts as in one process, and the worker really ran some of them."""
+    shot, detections, _ = rally_shot
+    serial = smooth_batch(detections, shot.scene)
+    received = []
+    receive = parallel._Worker.receive
+
+    def counted(worker: parallel._Worker) -> tuple[bool, object]:
+        received.append(worker)
+        return receive(worker)
+
+    monkeypatch.setattr(parallel._Worker, "receive", counted)
+    spread = smooth_batch(detections, shot.scene, workers=2)
+    assert len(received) > 10
+    for name in ("frame", "t", "position", "velocity", "covariance", "status", "track_id"):
+        np.testing.assert_array_equal(getattr(spread, name), getattr(serial, name))
+    assert len(spread.bounces) == len(serial.bounces)
+    for ours, theirs in zip(spread.bounces, serial.bounces, strict=True):
+        assert (ours.t, ours.plane, ours.restitution) == (theirs.t, theirs.plane, theirs.restitution)
+        np.testing.assert_array_equal(ours.position, theirs.position)
+    for name in ("accepted", "depth_accepted", "mahalanobis", "reason"):
+        np.testing.assert_array_equal(getattr(spread.verdicts, name), getattr(serial.verdicts, name))
 
 
 def test_forecast_rows_grow_uncertain(corner_shot) -> None:
@@ -403,7 +430,7 @@ def test_lagged_states_put_the_online_solution_on_the_segment_frames() -> None:
         frame=online_frames, t=online_frames / 60.0, position=states, velocity=np.ones((26, 3)),
         covariance=np.repeat(np.eye(3)[None], 26, 0), status=status, track_id=np.zeros(26, int),
     )
-    ctx = batch._Context(None, None, None, None, lagged=track)  # type: ignore[arg-type]
+    ctx = batch._Context(None, None, None, None, online=Pending(lambda: track))  # type: ignore[arg-type]
     out = batch._lagged_states(ctx, segment, segment.state)
     assert out is not None
     taken = (frames >= 14) & (frames < 25)
@@ -411,7 +438,8 @@ def test_lagged_states_put_the_online_solution_on_the_segment_frames() -> None:
     np.testing.assert_array_equal(out[taken, 3:], 1.0)
     np.testing.assert_array_equal(out[~taken], 0.0)
     later = np.arange(27, 53)  # 3 of the segment's 20 frames
-    short = batch._Context(None, None, None, None, lagged=replace(track, frame=later, t=later / 60.0))  # type: ignore[arg-type]
+    shifted = replace(track, frame=later, t=later / 60.0)
+    short = batch._Context(None, None, None, None, online=Pending(lambda: shifted))  # type: ignore[arg-type]
     assert batch._lagged_states(short, segment, segment.state) is None
 
 

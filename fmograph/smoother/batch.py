@@ -26,6 +26,7 @@ from fmograph.smoother.gating import NO_BACKGROUND_DEPTH, bleed_more_likely, can
 from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, flight_pieces, solve_segment
 from fmograph.smoother.launch import LAUNCH_STATES, fitted_state, launch_velocity
 from fmograph.smoother.options import SmootherOptions
+from fmograph.smoother.parallel import Pending, parallel_map, worker_count, worker_pool
 from fmograph.smoother.plausibility import hovering
 from fmograph.smoother.reverse import propagated_back, reverse_filter
 from fmograph.smoother.setup import (
@@ -55,8 +56,9 @@ class _Context:
     scene: Scene
     options: SmootherOptions
     surfaces: Surfaces
-    lagged: Track | None = None
-    """The fixed-lag online smoother's output on the same detections: a start for each track."""
+    online: Pending[Track] | None = None
+    """The fixed-lag online smoother's output on the same detections (a start for each track),
+    run beside the filter and the first passes when there is a worker pool."""
 
 
 def scene_surfaces(scene: Scene) -> Surfaces:
@@ -75,6 +77,7 @@ def smooth_batch(
     forecast: float = 0.0,
     options: SmootherOptions | None = None,
     oracle: Oracle | None = None,
+    workers: int = 1,
 ) -> Track:
     """Smooth every track in a recording with the ballistic + bounce factor graph.
 
@@ -84,10 +87,22 @@ def smooth_batch(
     by BIC, then re-associated with χ² gates on the leave-one-out residuals and solved again
     with Gaussian noise for honest covariances.  ``oracle`` (benchmarks only) replaces the
     decisions by the truth: the inlier rows, good depths and the true bounce and hit times.
+    ``workers`` > 1 spreads the independent trial solves over that many processes
+    (:mod:`fmograph.smoother.parallel`, Linux): the same track, sooner.
 
     >>> track = smooth_batch(detections, scene, forecast=0.5)   # doctest: +SKIP
     """
-    options = options or SmootherOptions()
+    with worker_pool(workers):
+        return _smooth_batch(detections, scene, forecast, options or SmootherOptions(), oracle)
+
+
+def _smooth_batch(
+    detections: Detections,
+    scene: Scene,
+    forecast: float,
+    options: SmootherOptions,
+    oracle: Oracle | None,
+) -> Track:
     ctx = _Context(prepare_measurements(detections, scene, options), scene, options, scene_surfaces(scene))
     meas = ctx.meas
     if oracle is not None:
@@ -97,7 +112,9 @@ def smooth_batch(
     if oracle is None and options.online_start:
         from fmograph.smoother.online import smooth_online  # the online smoother's own imports
 
-        ctx = replace(ctx, lagged=smooth_online(detections, scene, lag=ONLINE_START_LAG, options=options))
+        ctx = replace(
+            ctx, online=Pending(smooth_online, detections, scene, lag=ONLINE_START_LAG, options=options)
+        )
     model = ballistic_model(scene, options)
     rig = pinhole_rig(scene)
     segments = run_filter(meas, model, rig, ctx.surfaces, options, scene.camera.fps)
@@ -657,7 +674,7 @@ def _repair_heads(
             trials[-1] = np.concatenate([trials[-1], states[anchor + 1 : end + 1]])
         if len(trials) == 1:
             continue
-        solved = [solve_segment(local, trial, kinds, with_covariance=False) for trial in trials]
+        solved = _solve_all([_job(local, trial, kinds) for trial in trials])
         scores = [_truncated_cost(local, solution) for solution in solved]
         best = int(np.argmin(scores))
         if best > 0:
@@ -710,13 +727,14 @@ def _repair_depth_runs(
         windowed = _current_window(problem, solution, a, b)
         if windowed is None:
             continue
-        local, kinds, current = windowed
-        best, best_cost = None, _truncated_cost(local, current)
+        local, kinds, current_job = windowed
         stretch = (max(a, first - REPAIR_MARGIN_STATES), min(b, last + REPAIR_MARGIN_STATES))
-        for start in _launch_starts(
+        starts = _launch_starts(
             ctx, problem.t, solution, (a, b), stretch, (before, after), (point_state, points)
-        ):
-            trial = solve_segment(local, start, kinds, with_covariance=False)
+        )
+        current, *trials = _solve_all([current_job, *(_job(local, start, kinds) for start in starts)])
+        best, best_cost = None, _truncated_cost(local, current)
+        for trial in trials:
             cost = _truncated_cost(local, trial)
             if cost < best_cost:
                 best, best_cost = trial, cost
@@ -730,17 +748,15 @@ def _repair_depth_runs(
 
 def _current_window(
     problem: SegmentProblem, solution: SegmentSolution, a: int, b: int
-) -> tuple[SegmentProblem, np.ndarray, SegmentSolution] | None:
-    """The window a..b of the problem, its hits, and the track re-solved on it (the baseline a
-    window re-solve from another start must beat); None if too few measurements fall in it."""
+) -> tuple[SegmentProblem, np.ndarray, _SolveJob] | None:
+    """The window a..b of the problem, its hits, and the job re-solving the track on it (the
+    baseline a window re-solve from another start must beat); None if too few measurements fall
+    in it."""
     local = _window(problem, a, b)
     if local is None:
         return None
     kinds = np.where(solution.kinds[a:b] == HIT, HIT, 0)
-    current = solve_segment(
-        local, solution.states[a : b + 1], kinds, initial_planes=solution.planes[a:b], with_covariance=False
-    )
-    return local, kinds, current
+    return local, kinds, _job(local, solution.states[a : b + 1], kinds, initial_planes=solution.planes[a:b])
 
 
 def _depth_points(ctx: _Context, association: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -910,23 +926,38 @@ def _robust_pass(
         fill_states, fill_planes = segment.bounce_fill
         starts.append((fill_states, np.zeros_like(kinds), fill_planes[1:], True))
     robust, score, robust_cost = None, np.inf, np.inf
-    for number, (x, k, planes, keep) in enumerate(starts):
-        candidate = solve_segment(
-            problem, x, k, initial_planes=planes, keep_initial_planes=keep, with_covariance=False
+    first, consistent = 0, False
+    while first < len(starts) and not consistent:
+        # The starts always tried go together (with the next ones, up to a multiple of the pool's
+        # width), the others a pool's width at a time: those solved past the first consistent one
+        # are discarded, so the answer is the sequential one.
+        width = worker_count()
+        count = -(-always_tried // width) * width if first == 0 else width
+        batch = starts[first : first + count]
+        solved = _solve_all(
+            [
+                _job(problem, x, k, initial_planes=planes, keep_initial_planes=keep)
+                for x, k, planes, keep in batch
+            ]
         )
-        candidate_score, candidate_cost = _scored(problem, candidate)
-        if candidate_score < score:
-            robust, score, robust_cost = candidate, candidate_score, candidate_cost
-        if number >= always_tried - 1 and _consistent(problem, robust_cost):
-            break
+        for number, candidate in enumerate(solved, start=first):
+            candidate_score, candidate_cost = _scored(problem, candidate)
+            if candidate_score < score:
+                robust, score, robust_cost = candidate, candidate_score, candidate_cost
+            if number >= always_tried - 1 and _consistent(problem, robust_cost):
+                consistent = True
+                break
+        first += count
     if np.sum(all_depth) < 5:
         origin = np.asarray(ctx.scene.translation)
+        hits = np.where(robust.kinds == HIT, HIT, 0)
+        jobs = []
         for scale in (0.6, 1.6):
             scaled = robust.states.copy()
             scaled[:, :3] = origin + scale * (scaled[:, :3] - origin)
             scaled[:, 3:] *= scale
-            hits = np.where(robust.kinds == HIT, HIT, 0)
-            alternative = solve_segment(problem, scaled, hits, with_covariance=False)
+            jobs.append(_job(problem, scaled, hits))
+        for alternative in _solve_all(jobs):
             alternative_score, _ = _scored(problem, alternative)
             if alternative_score < score:
                 robust, score = alternative, alternative_score
@@ -963,16 +994,19 @@ def _contact_searched(
             break
         if all(abs(hypothesis.state - c.state) >= CONTACT_SEPARATION for c in chosen):
             chosen.append(hypothesis)
-    solved = []
     whole = (0, len(segment.t) - 1)
+    trials = []
     for hypothesis in chosen:
         # The track's hits may be real (a rally) or stand-ins for missed bounces: both readings.
         pieces = {whole, _contact_piece(robust.kinds, hypothesis.state)}
         for piece in sorted(pieces):
             kinds = _contact_kinds(robust.kinds, piece)
-            start = _contact_flight(ctx, segment.t, robust.states, hypothesis, piece)
-            candidate = _solved_from_afar(problem, start, kinds)
-            solved.append((_scored(problem, candidate)[0], candidate, kinds))
+            trials.append((_contact_flight(ctx, segment.t, robust.states, hypothesis, piece), kinds))
+    candidates = _solve_all([_job(problem, start, kinds, continued=True) for start, kinds in trials])
+    solved = [
+        (_scored(problem, candidate)[0], candidate, kinds)
+        for candidate, (_, kinds) in zip(candidates, trials, strict=True)
+    ]
     solved.sort(key=lambda entry: entry[0])
     for _, candidate, kinds in solved[:CONTACT_REFINED]:
         candidate, candidate_score = _shifted_bounces(problem, candidate, kinds)
@@ -1019,11 +1053,11 @@ def _repair_by_contacts(
         windowed = _current_window(problem, solution, a, b)
         if windowed is None:
             continue
-        local, _, current = windowed
+        local, _, current_job = windowed
         piece = _contact_piece(solution.kinds, k)
         trial_kinds = _contact_kinds(solution.kinds, piece)[a:b]
         start = _contact_flight(ctx, problem.t, solution.states, hypothesis, piece)[a : b + 1]
-        trial = _solved_from_afar(local, start, trial_kinds)
+        current, trial = _solve_all([current_job, _job(local, start, trial_kinds, continued=True)])
         trial, trial_score = _shifted_bounces(local, trial, trial_kinds)
         if trial_score > _scored(local, current)[0] - CONTACT_MIN_GAIN:
             continue
@@ -1032,13 +1066,6 @@ def _repair_by_contacts(
         plan.kinds[a:b] = trial.kinds
         solution = _with_hits(problem, solution, plan)
     return solution
-
-
-def _solved_from_afar(problem: SegmentProblem, start: np.ndarray, kinds: np.ndarray) -> SegmentSolution:
-    """A solve continued once from where it stopped: a start metres from the track needs more
-    iterations than one solve allows."""
-    first = solve_segment(problem, start, kinds, with_covariance=False)
-    return solve_segment(problem, first.states, kinds, initial_planes=first.planes, with_covariance=False)
 
 
 def _segment_contacts(
@@ -1121,20 +1148,15 @@ def _shifted_bounces(
         if best.planes[interval] == NO_PLANE:
             continue
         moved, moved_score = None, best_score
+        jobs = []
         for shift in BOUNCE_SHIFTS:
             target = interval + shift
             if not 0 <= target < best.planes.size or best.planes[target] != NO_PLANE or kinds[target] == HIT:
                 continue
             planes = best.planes.copy()
             planes[target], planes[interval] = planes[interval], NO_PLANE
-            trial = solve_segment(
-                problem,
-                best.states,
-                kinds,
-                initial_planes=planes,
-                keep_initial_planes=True,
-                with_covariance=False,
-            )
+            jobs.append(_job(problem, best.states, kinds, initial_planes=planes, keep_initial_planes=True))
+        for trial in _solve_all(jobs):
             trial_score = _scored(problem, trial)[0]
             if trial_score < moved_score:
                 moved, moved_score = trial, trial_score
@@ -1148,7 +1170,7 @@ ONLINE_START_LAG = 0.5
 
 def _lagged_states(ctx: _Context, segment: FilteredSegment, states: np.ndarray) -> np.ndarray | None:
     """The online smoother's states at the segment's frames (the filter's where it has none)."""
-    lagged = ctx.lagged
+    lagged = ctx.online.result() if ctx.online is not None else None
     if lagged is None or not len(lagged):
         return None
     rows = lagged.status != "forecast"
@@ -1428,21 +1450,30 @@ def _best_hit_interval(
     """
     solved: dict[int, SegmentSolution] = {}
 
-    def cost(interval: int) -> float:
-        if interval not in solved:
+    def solve(intervals: range) -> None:
+        """Each interval's window solved from both starts (in parallel), the better one kept."""
+        new = [interval for interval in intervals if interval not in solved]
+        jobs = []
+        for interval in new:
             trial_kinds, trial_planes = kinds.copy(), planes.copy()
             trial_kinds[interval], trial_planes[interval] = HIT, NO_PLANE
-            solved[interval] = solve_segment(
-                local, states, trial_kinds, initial_planes=trial_planes, with_covariance=False
-            )
-            other = solve_segment(local, carried_back(interval), trial_kinds, with_covariance=False)
-            if other.chi2 < solved[interval].chi2:
-                solved[interval] = other
+            jobs.append(_job(local, states, trial_kinds, initial_planes=trial_planes))
+            jobs.append(_job(local, carried_back(interval), trial_kinds))
+        results = _solve_all(jobs)
+        for index, interval in enumerate(new):
+            own, other = results[2 * index], results[2 * index + 1]
+            solved[interval] = other if other.chi2 < own.chi2 else own
+
+    def cost(interval: int) -> float:
         return solved[interval].chi2
 
     stride = max(1, (last - first + 1) // JUNCTION_COARSE_TRIALS)
-    coarse = min(range(first, last + 1, stride), key=cost)
-    fine = min(range(max(first, coarse - stride + 1), min(last, coarse + stride - 1) + 1), key=cost)
+    coarse_range = range(first, last + 1, stride)
+    solve(coarse_range)
+    coarse = min(coarse_range, key=cost)
+    fine_range = range(max(first, coarse - stride + 1), min(last, coarse + stride - 1) + 1)
+    solve(fine_range)
+    fine = min(fine_range, key=cost)
     return fine, solved[fine]
 
 
@@ -1490,19 +1521,21 @@ def _place_junction_hits(
             continue
         planes = plan.planes[a:b].copy()
         window_states = plan.states[a : b + 1].copy()
-        base = solve_segment(local, window_states, kinds[a:b], initial_planes=planes, with_covariance=False)
+        readings = [_job(local, window_states, kinds[a:b], initial_planes=planes)]
         if bounce_fill is not None:
             fill_states, fill_planes = bounce_fill
-            filled = solve_segment(
-                local,
-                fill_states[a : b + 1],
-                kinds[a:b],
-                initial_planes=fill_planes[a + 1 : b + 1],
-                keep_initial_planes=True,
-                with_covariance=False,
+            readings.append(
+                _job(
+                    local,
+                    fill_states[a : b + 1],
+                    kinds[a:b],
+                    initial_planes=fill_planes[a + 1 : b + 1],
+                    keep_initial_planes=True,
+                )
             )
-            if filled.chi2 < base.chi2:
-                base = filled
+        base, *filled = _solve_all(readings)
+        if filled and filled[0].chi2 < base.chi2:
+            base = filled[0]
         settled = min(last + 1 + SETTLE_FRAMES, b)
 
         def carried_back(interval: int, a: int = a, b: int = b, settled: int = settled) -> np.ndarray:
@@ -1575,10 +1608,8 @@ def _search_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan
             local, plan.states[a : b + 1], kinds[a:b], initial_planes=plan.planes[a:b], with_covariance=False
         )
         best: SegmentSolution | None = None
-        for interval in range(peak - 2, peak + 2):
-            if interval < a or interval >= b or kinds[interval] == HIT:
-                continue
-            trial = _solved_with_hit(local, base, kinds[a:b], interval - a)
+        intervals = [i for i in range(peak - 2, peak + 2) if a <= i < b and kinds[i] != HIT]
+        for trial in _solve_all([_hit_job(local, base, kinds[a:b], i - a) for i in intervals]):
             if best is None or trial.chi2 < best.chi2:
                 best = trial
         if best is not None and base.chi2 - best.chi2 > penalty:
@@ -1611,10 +1642,9 @@ def _shift_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan:
         best, best_interval = current, hit
         without = kinds[a:b].copy()
         without[hit - a] = 0
-        for interval in (hit - 1, hit + 1):
-            if interval < a or interval >= b or kinds[interval] == HIT:
-                continue
-            trial = _solved_with_hit(local, current, without, interval - a)
+        intervals = [i for i in (hit - 1, hit + 1) if a <= i < b and kinds[i] != HIT]
+        trials = _solve_all([_hit_job(local, current, without, i - a) for i in intervals])
+        for interval, trial in zip(intervals, trials, strict=True):
             if trial.chi2 < best.chi2:
                 best, best_interval = trial, interval
         if best_interval != hit:
@@ -1623,16 +1653,44 @@ def _shift_hits(problem: SegmentProblem, solution: SegmentSolution) -> _HitPlan:
     return plan
 
 
-def _solved_with_hit(
-    local: SegmentProblem, start: SegmentSolution, kinds: np.ndarray, interval: int
+_SolveJob = tuple[SegmentProblem, np.ndarray, "np.ndarray | None", dict[str, object]]
+
+
+def _job(
+    problem: SegmentProblem, states: np.ndarray, kinds: np.ndarray | None, **options: object
+) -> _SolveJob:
+    """One ``solve_segment`` call as data (without covariances unless asked), for ``_solve_all``."""
+    return problem, states, kinds, {"with_covariance": False, **options}
+
+
+def _solve_job(
+    problem: SegmentProblem, states: np.ndarray, kinds: np.ndarray | None, options: dict[str, object]
 ) -> SegmentSolution:
+    """``solve_segment``; with ``continued`` (a start metres from the track, which needs more
+    iterations than one solve allows) continued once from where it stopped."""
+    options = dict(options)
+    continued = bool(options.pop("continued", False))
+    solution = solve_segment(problem, states, kinds, **options)  # type: ignore[arg-type]
+    if continued:
+        solution = solve_segment(
+            problem, solution.states, kinds, initial_planes=solution.planes, with_covariance=False
+        )
+    return solution
+
+
+def _solve_all(jobs: list[_SolveJob]) -> list[SegmentSolution]:
+    """Independent solves, in job order, on the worker pool's processes (:mod:`parallel`)."""
+    return parallel_map(_solve_job, jobs)
+
+
+def _hit_job(local: SegmentProblem, start: SegmentSolution, kinds: np.ndarray, interval: int) -> _SolveJob:
     """The window ``local`` solved from ``start`` with its interval kinds ``kinds`` and a hit at
     ``interval`` (window-relative)."""
     trial_kinds = kinds.copy()
     trial_kinds[interval] = HIT
     trial_planes = start.planes.copy()
     trial_planes[interval] = NO_PLANE
-    return solve_segment(local, start.states, trial_kinds, initial_planes=trial_planes, with_covariance=False)
+    return _job(local, start.states, trial_kinds, initial_planes=trial_planes)
 
 
 def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Context) -> _HitPlan:
@@ -1654,13 +1712,12 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Contex
         if local is None:
             continue
         states, planes = plan.states[a : b + 1], plan.planes[a:b]
-        with_hit = solve_segment(local, states, kinds[a:b], initial_planes=planes, with_covariance=False)
         trial_kinds = kinds[a:b].copy()
         trial_kinds[hit - a] = 0
-        without = solve_segment(local, states, trial_kinds, initial_planes=planes, with_covariance=False)
-        # Truncated costs: a clutter blob the hit's flight passes through costs the other reading
-        # its gate, not the unbounded robust cost.
-        without_cost = _truncated_cost(local, without)
+        window_solves = [
+            _job(local, states, kinds[a:b], initial_planes=planes),
+            _job(local, states, trial_kinds, initial_planes=planes),
+        ]
         # The states around a hit were shaped by it: where it stands in for a bounce (or a range)
         # the track got wrong, the no-hit reading is only found from one side carried across.
         # A flight carried across starts further from its optimum than the hit's own states: it
@@ -1674,7 +1731,12 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Contex
             if any(np.array_equal(carried, earlier) for earlier in tried):
                 continue  # no other hit on that side: bounded carries the same flight
             tried.append(carried)
-            other = solve_segment(converged, carried, trial_kinds, with_covariance=False)
+            window_solves.append(_job(converged, carried, trial_kinds))
+        with_hit, without, *others = _solve_all(window_solves)
+        # Truncated costs: a clutter blob the hit's flight passes through costs the other reading
+        # its gate, not the unbounded robust cost.
+        without_cost = _truncated_cost(local, without)
+        for other in others:
             other_cost = _truncated_cost(local, other)
             if other_cost < without_cost:
                 without, without_cost = other, other_cost
