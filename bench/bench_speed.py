@@ -1,11 +1,13 @@
 """Batch smoothing throughput and memory on long 60 fps recordings (issue 4's speed target).
 
-    python bench/bench_speed.py [--minutes 1] [--repeats 3]
+    python bench/bench_speed.py [--minutes 1] [--repeats 3] [--workers 2]
 
 Builds a recording of back-to-back simulated rallies (30 s each, renumbered into one frame
 sequence), then times ``smooth_batch`` on the first half and on the whole (process start-up and
 simulation excluded; median of ``--repeats``), and traces Python memory peaks to show whether
 memory grows linearly with frames.  Target: ≥ 10,000 frames/s on one core with the defaults.
+``--workers N`` (N > 1) adds the whole recording timed with the batch smoother's trial solves on N
+processes (the CLI's default; the same tracks), in the same run.
 """
 
 from __future__ import annotations
@@ -54,12 +56,12 @@ def long_recording(minutes: float) -> tuple[Detections, object, int]:
     return merged, scene, offset
 
 
-def timed(detections: Detections, scene: object, repeats: int) -> tuple[float, int]:
+def timed(detections: Detections, scene: object, repeats: int, workers: int = 1) -> tuple[float, int]:
     times = []
     rows = 0
     for _ in range(repeats):
         start = time.perf_counter()
-        track = smooth_batch(detections, scene)
+        track = smooth_batch(detections, scene, workers=workers)
         times.append(time.perf_counter() - start)
         rows = len(track)
     return statistics.median(times), rows
@@ -77,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=1.0)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=1, help="also time the whole on this many processes")
     args = parser.parse_args(argv)
     detections, scene, frames = long_recording(args.minutes)
     half = detections.subset(detections.frame < frames // 2)
@@ -88,16 +91,23 @@ def main(argv: list[str] | None = None) -> int:
         memory = peak_memory(dets, scene)
         results.append((count, seconds, memory))
         rows.append(f"| {name} | {count} | {seconds:.2f} | {count / seconds:.0f} | {memory:.1f} |")
+    (n1, s1, m1), (n2, s2, m2) = results
+    spread = None
+    if args.workers > 1:
+        spread, _ = timed(detections, scene, args.repeats, args.workers)
+        name = f"whole, {args.workers} processes"
+        rows.append(f"| {name} | {frames} | {spread:.2f} | {frames / spread:.0f} | |")
     print(
-        f"Batch smoothing, {args.minutes:g} min of 60 fps rallies, one process "
-        f"(python bench/bench_speed.py --minutes {args.minutes:g})\n"
+        f"Batch smoothing, {args.minutes:g} min of 60 fps rallies, one process unless said "
+        f"(python bench/bench_speed.py --minutes {args.minutes:g} --workers {args.workers})\n"
     )
     print("\n".join(rows))
-    (n1, s1, m1), (n2, s2, m2) = results
     print(
         f"\ntime ratio whole/half {s2 / s1:.2f} (linear: {n2 / n1:.2f}); memory ratio {m2 / m1:.2f}; "
         f"target ≥ 10,000 frames/s: {'met' if n2 / s2 >= 10_000 else 'NOT met'} ({n2 / s2:.0f})"
     )
+    if spread is not None:
+        print(f"{args.workers} processes: {s2 / spread:.2f}× one")
     return 0
 
 

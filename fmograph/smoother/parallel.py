@@ -8,8 +8,8 @@ core), so they go to forked processes.
 
 Results do not depend on the worker count: every job runs the same function on the same
 inputs, a worker runs one job at a time, and results come back in job order.  A job goes only
-to an idle worker (never into a queue behind a busy one); this process works through the list
-from the other end meanwhile, so a map never waits for a worker that is busy elsewhere.  Where
+to an idle worker (never into a queue behind a busy one), and this process takes the next job
+itself meanwhile, so a map never waits for a worker that is busy elsewhere.  Where
 ``fork`` is not the platform's safe default (macOS, Windows), or inside a worker, everything
 runs in this process.
 """
@@ -19,6 +19,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import sys
+import threading
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
@@ -154,44 +155,71 @@ def _idle() -> list[_Worker]:
 def parallel_map(function: Callable[..., Result], jobs: Sequence[tuple[Any, ...]]) -> list[Result]:
     """``[function(*job) for job in jobs]``, the jobs spread over the current pool's processes.
 
-    ``function`` and the jobs must pickle (a module-level function, plain data).
+    Jobs are taken in list order by whichever process is free (put the longest first): this one
+    runs jobs itself while a thread per idle worker hands that worker the next job as soon as it
+    has returned the last.  ``function`` and the jobs must pickle (a module-level function,
+    plain data).
     """
     global _nested
-    if len(jobs) < 2 or not _idle():
+    workers = _idle()
+    if len(jobs) < 2 or not workers:
         return [function(*job) for job in jobs]
     results: list[Any] = [None] * len(jobs)
-    done = [False] * len(jobs)
-    running: dict[int, _Worker] = {}
-    front, back = 0, len(jobs) - 1  # workers take jobs from the front, this process from the back
+    lock = threading.Lock()
+    following = [0]
+    failures: list[BaseException] = []
 
-    def collect(index: int, worker: _Worker) -> None:
-        ok, value = worker.receive()
-        results[index], done[index] = (value, True) if ok else (function(*jobs[index]), True)
+    def take() -> int | None:
+        with lock:
+            index = following[0]
+            if index >= len(jobs) or failures:
+                return None
+            following[0] = index + 1
+            return index
 
-    while front <= back:
-        for index, worker in list(running.items()):
-            if worker.ready():
-                collect(index, worker)
-                del running[index]
-        for worker in _idle():
-            if front > back - 1:  # leave the last job to this process
-                break
-            if worker.send((function, jobs[front], {})):
-                running[front] = worker
-                front += 1
-        if front > back:
-            break
-        # A map inside a job run here runs serially: the workers are this map's.
-        _nested = True
-        try:
-            results[back], done[back] = function(*jobs[back]), True
-        finally:
-            _nested = False
-        back -= 1
-    for index, worker in running.items():
-        collect(index, worker)
-    assert all(done)
+    def feed(worker: _Worker) -> None:
+        index = take()
+        while index is not None:
+            try:
+                ok, value = worker.receive() if worker.send((function, jobs[index], {})) else (False, None)
+            except BaseException as error:  # a job that failed there: raised here, below
+                with lock:
+                    failures.append(error)
+                return
+            if not ok:  # the worker died: this job is run here afterwards, the worker not used again
+                results[index] = _UNFINISHED
+                return
+            results[index] = value
+            index = take()
+
+    feeders = [threading.Thread(target=feed, args=(worker,), daemon=True) for worker in workers]
+    for feeder in feeders:
+        feeder.start()
+    # A map inside a job run here runs serially: the workers are this map's.
+    _nested = True
+    try:
+        index = take()
+        while index is not None:
+            results[index] = function(*jobs[index])
+            index = take()
+    except BaseException:
+        with lock:
+            following[0] = len(jobs)
+        raise
+    finally:
+        _nested = False
+        for feeder in feeders:
+            feeder.join()
+    if failures:
+        raise failures[0]
+    for index, result in enumerate(results):
+        if result is _UNFINISHED:
+            results[index] = function(*jobs[index])
     return results
+
+
+_UNFINISHED = object()
+"""The result slot of a job whose worker died before it returned (the job is run here)."""
 
 
 class Pending(Generic[Result]):
