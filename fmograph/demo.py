@@ -22,6 +22,7 @@ from fmograph.io.track import write_track
 from fmograph.io.truth import read_truth
 from fmograph.metrics import evaluate
 from fmograph.smoother import smooth
+from fmograph.smoother.parallel import default_workers
 
 SAMPLE = Path(__file__).resolve().parent.parent / "data" / "sample"
 
@@ -40,8 +41,10 @@ def run_sample(out: Path, sample: Path = SAMPLE) -> list[str]:
     truth = read_truth(sample / "truth.csv")
     rows = []
     for mode in ("batch", "reference"):
+        # The batch as the CLI runs it: its trial solves on the CPUs (the same track on one).
+        extra = {"workers": default_workers()} if mode == "batch" else {}
         start = time.perf_counter()
-        track = smooth(detections, scene, mode=mode, forecast=0.3)
+        track = smooth(detections, scene, mode=mode, forecast=0.3, **extra)
         seconds = time.perf_counter() - start
         write_track(out / f"track_{mode}.csv", track, scene)
         if track.verdicts is not None:
@@ -78,7 +81,7 @@ def run_rendered(out: Path) -> list[str]:
     write_simulation(shot, recording, detections, labels)
     truth = read_truth(recording / "truth.csv")
     start = time.perf_counter()
-    result = track_recording(recording, out=out / "track_rendered.csv")
+    result = track_recording(recording, out=out / "track_rendered.csv", workers=default_workers())
     seconds = time.perf_counter() - start
     scene = read_scene(recording / "scene.json")
     return [_row("rendered rally, track (classical + batch)", evaluate(result.track, truth, scene), seconds)]

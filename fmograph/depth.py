@@ -17,7 +17,6 @@ ray through the box centre.
 from __future__ import annotations
 
 import itertools
-import warnings
 from dataclasses import dataclass
 from typing import Literal
 
@@ -103,10 +102,20 @@ class DepthBackground:
         if len(self._frames) < 3:
             return None
         stack = np.stack([frame[y0:y1, x0:x1] for frame in self._frames])
-        stack = np.where(valid_depth_mask(stack), stack, np.nan)
-        with np.errstate(all="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels give NaN, as wanted
-            return np.nanmedian(stack, axis=0)
+        return nanmedian_first_axis(np.where(valid_depth_mask(stack), stack, np.nan))
+
+
+def nanmedian_first_axis(stack: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(stack, axis=0)`` (NaN where a pixel has no value), the same numbers ~4×
+    faster: for the few frames of a small crop numpy takes its masked-array path."""
+    ordered = np.sort(stack, axis=0)  # NaN sorts last
+    count = np.count_nonzero(~np.isnan(stack), axis=0)
+    last = stack.shape[0] - 1
+    low = np.take_along_axis(ordered, np.maximum((count - 1) // 2, 0)[None], axis=0)[0]
+    high = np.take_along_axis(ordered, np.minimum(count // 2, last)[None], axis=0)[0]
+    median = (low + high) / np.asarray(2, dtype=stack.dtype)
+    median[count == 0] = np.nan
+    return median
 
 
 def valid_depth_mask(depth: np.ndarray, min_depth: float = 0.1, max_depth: float = 40.0) -> np.ndarray:
@@ -244,7 +253,7 @@ def _sample_cluster(
         if behind is not None:
             surface_behind = behind[rows[start:stop][on_cap], cols[start:stop][on_cap]]
             if np.any(np.isfinite(surface_behind)):
-                static = float(np.nanmedian(surface_behind))
+                static = float(np.median(surface_behind[np.isfinite(surface_behind)]))
                 margin = options.background_sigmas * float(noise.sigma(static))
                 if np.median(cluster[on_cap]) > static - margin:
                     continue  # the surface behind the ball, seen where the ball left no depth

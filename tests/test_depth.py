@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fmograph.camera import apparent_radius_px, surface_depth
-from fmograph.depth import StereoNoise, sample_depth, valid_depth_mask
+from fmograph.depth import StereoNoise, nanmedian_first_axis, sample_depth, valid_depth_mask
 from fmograph.model import Camera, Detections, Scene
 
 RADIUS = 0.028575
@@ -245,3 +245,24 @@ def test_sampled_sigma_travels_to_the_smoother_with_a_floor(scene: Scene) -> Non
     # Without a σ column the smoother's own σ(z) is used.
     plain = Detections(**{**detections.__dict__, "depth_sigma": None})
     np.testing.assert_allclose(prepare_measurements(plain, scene, options).depth_sigma[:2], prior)
+
+
+def test_nanmedian_of_a_stack_is_numpys_bit_for_bit() -> None:
+    """Odd and even counts of valid frames, ties, and pixels never valid (NaN)."""
+    import warnings
+
+    rng = np.random.default_rng(11)
+    for trial in range(60):
+        frames, rows, cols = int(rng.integers(3, 10)), int(rng.integers(1, 30)), int(rng.integers(1, 30))
+        stack = rng.uniform(0.5, 12.0, (frames, rows, cols)).astype(np.float32)
+        if trial % 2:
+            stack = np.round(stack, 1)  # equal depths in one pixel's frames
+        stack[rng.random(stack.shape) < rng.uniform(0.0, 0.8)] = np.nan
+        stack[:, 0, 0] = np.nan
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # numpy warns on the all-NaN pixel
+            expected = np.nanmedian(stack, axis=0)
+        result = nanmedian_first_axis(stack)
+        assert result.dtype == expected.dtype
+        np.testing.assert_array_equal(result, expected)
+        assert np.isnan(result[0, 0])
