@@ -20,6 +20,7 @@ import time
 import tracemalloc
 
 import numpy as np
+from machine import parallel_capacity
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -92,8 +93,9 @@ def main(argv: list[str] | None = None) -> int:
         results.append((count, seconds, memory))
         rows.append(f"| {name} | {count} | {seconds:.2f} | {count / seconds:.0f} | {memory:.1f} |")
     (n1, s1, m1), (n2, s2, m2) = results
-    spread = None
+    spread, capacity = None, None
     if args.workers > 1:
+        capacity = parallel_capacity(args.workers)
         spread, _ = timed(detections, scene, args.repeats, args.workers)
         name = f"whole, {args.workers} processes"
         rows.append(f"| {name} | {frames} | {spread:.2f} | {frames / spread:.0f} | |")
@@ -107,7 +109,10 @@ def main(argv: list[str] | None = None) -> int:
         f"target ≥ 10,000 frames/s: {'met' if n2 / s2 >= 10_000 else 'NOT met'} ({n2 / s2:.0f})"
     )
     if spread is not None:
-        print(f"{args.workers} processes: {s2 / spread:.2f}× one")
+        print(
+            f"{args.workers} processes: {s2 / spread:.2f}× one; the machine gave {args.workers} processes "
+            f"{capacity:.2f} cores' worth of work just before (bench/machine.py)"
+        )
     return 0
 
 

@@ -16,6 +16,9 @@ of each stage:
 * CPU: the process's CPU time per frame, all threads together (on a busy machine the wall
   times grow, the CPU time much less).
 
+The header and the last line say how many cores' worth of work two processes get done on the
+machine at that moment (``bench/machine.py``): the batch smoother's workers gain what it gives.
+
 A second table times decoding alone (every frame read in order, nothing else), the cost the
 read stage hides behind detection.
 
@@ -32,6 +35,7 @@ import time
 from pathlib import Path
 
 import cv2
+from machine import parallel_capacity
 
 from fmograph.io.recording import read_recording
 from fmograph.pipeline import TrackResult, track_recording
@@ -84,7 +88,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{args.threads} OpenCV threads, decode ahead {args.decode_ahead}, median of {args.repeats} runs"
         )
         load = os.getloadavg()[0]
-        print(f"{os.cpu_count()} CPUs, load average {load:.1f} at the start (other work slows it)")
+        print(
+            f"{os.cpu_count()} CPUs, load average {load:.1f} at the start (other work slows it); "
+            f"two processes get {parallel_capacity():.2f} cores' worth of work done (bench/machine.py)"
+        )
         header = (
             f"{'scenario':>8} {'workers':>7} {'frames':>6} {'frames/s':>8}  {'ms/frame:':<9}"
             + "".join(f"{stage:>8}" for stage in STAGES)
@@ -134,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
             count = timings[0][0]
             seconds = statistics.median(seconds for _, seconds in timings)
             print(f"{scenario:>8} {count:>6} {count / seconds:>8.1f} {1000.0 * seconds / count:>8.2f}")
-        print(f"load average {os.getloadavg()[0]:.1f} at the end")
+        capacity = parallel_capacity()
+        print(f"load average {os.getloadavg()[0]:.1f} at the end; two processes: {capacity:.2f} cores' worth")
     return 0
 
 
