@@ -11,7 +11,8 @@ inputs, a worker runs one job at a time, and results come back in job order.  A 
 to an idle worker (never into a queue behind a busy one), and this process takes the next job
 itself meanwhile, so a map never waits for a worker that is busy elsewhere.  Where
 ``fork`` is not the platform's safe default (macOS, Windows), or inside a worker, everything
-runs in this process.
+runs in this process.  The workers are forked when the pool opens: a caller with threads of its
+own should open it while they hold no locks (the smoother's pool opens inside ``smooth``).
 """
 
 from __future__ import annotations
@@ -52,9 +53,6 @@ class _Worker:
             return False
         self.busy = True
         return True
-
-    def ready(self) -> bool:
-        return self.busy and self.connection.poll()
 
     def receive(self) -> tuple[bool, Any]:
         """(ok, result or the worker's error); ok False and None if the worker died."""
