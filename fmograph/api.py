@@ -155,11 +155,9 @@ def smooth(
             extra["lag"] = lag
         if online_output is not None:
             extra["online_output"] = online_output
-    if workers != 1:
-        if mode != "batch":
-            raise ValueError("workers only applies to mode='batch'")
-        extra["workers"] = workers
-    return _smooth(detections, scene, mode=mode, forecast=forecast, **extra)
+    if workers != 1 and mode != "batch":
+        raise ValueError("workers only applies to mode='batch'")
+    return _smooth(detections, scene, mode=mode, forecast=forecast, workers=workers, **extra)
 
 
 def forecast(

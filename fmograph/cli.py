@@ -170,9 +170,7 @@ def _run_smooth(args: argparse.Namespace) -> int:
     if args.detections == "-" and args.mode == "online":
         return _run_smooth_stream(args, scene, options)
     detections = read_detections(args.detections, fps=scene.camera.fps)
-    if args.mode == "batch":
-        options["workers"] = args.workers
-    track = smooth(detections, scene, mode=args.mode, forecast=args.forecast, **options)
+    track = smooth(detections, scene, mode=args.mode, forecast=args.forecast, workers=args.workers, **options)
     if args.annotate is not None and track.verdicts is None:
         raise InputError(args.annotate, None, None, f"--mode {args.mode} gives no per-detection verdicts")
 

@@ -42,9 +42,8 @@ def run_sample(out: Path, sample: Path = SAMPLE) -> list[str]:
     rows = []
     for mode in ("batch", "reference"):
         # The batch as the CLI runs it: its trial solves on the CPUs (the same track on one).
-        extra = {"workers": default_workers()} if mode == "batch" else {}
         start = time.perf_counter()
-        track = smooth(detections, scene, mode=mode, forecast=0.3, **extra)
+        track = smooth(detections, scene, mode=mode, forecast=0.3, workers=default_workers())
         seconds = time.perf_counter() - start
         write_track(out / f"track_{mode}.csv", track, scene)
         if track.verdicts is not None:

@@ -184,8 +184,7 @@ def track_recording(
     finally:
         source.close()  # stops the decoding threads if the detector gave up early
     detected = time.perf_counter()
-    extra = {"workers": workers} if mode == "batch" and workers != 1 else {}
-    track = smooth(detections, scene, mode=mode, forecast=forecast, **extra)
+    track = smooth(detections, scene, mode=mode, forecast=forecast, workers=workers)
     smoothed = time.perf_counter()
     if out is not None:
         from fmograph.io.detections import write_detections

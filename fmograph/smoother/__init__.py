@@ -19,6 +19,7 @@ def smooth(
     *,
     mode: Mode = "batch",
     forecast: float = 0.0,
+    workers: int = 1,
     **options: object,
 ) -> Track:
     """Estimate the ball's 3D track from detections.
@@ -26,7 +27,8 @@ def smooth(
     ``mode``: ``"batch"`` (whole-recording factor graph, the default), ``"online"`` (fixed-lag
     sliding window; ``lag`` and ``online_output`` options), or ``"reference"`` (the paper's
     kinematic tracker).  ``forecast`` seconds of ``forecast`` rows are appended after the last
-    frame of each track.  Other keyword options go to the chosen estimator.
+    frame of each track.  ``workers``: the batch smoother's processes (the online and reference
+    estimators run frame by frame in this one).  Other keyword options go to the chosen estimator.
     The returned ``Track.verdicts`` says, per input row, whether it was accepted and its
     Mahalanobis distance.
 
@@ -41,7 +43,7 @@ def smooth(
     if mode == "batch":
         from fmograph.smoother.batch import smooth_batch
 
-        return smooth_batch(detections, scene, forecast=forecast, **options)  # type: ignore[arg-type]
+        return smooth_batch(detections, scene, forecast=forecast, workers=workers, **options)  # type: ignore[arg-type]
     if mode == "online":
         from fmograph.smoother.online import smooth_online
 
