@@ -168,6 +168,26 @@ def test_racquet_hits_are_found(rally_shot) -> None:
     assert near >= 0.5 * len(hits)
 
 
+def test_a_far_wall_bounce_is_placed_where_the_pixels_meet_the_wall(rally_shot) -> None:
+    """The rally's front-wall bounce after the first hit (frame 41.3, 12 m from the camera, where a
+    depth's σ is 0.6 m and two bled depths read the wall): the settled track bounced two frames
+    early, 53 cm off over frames 35–56, in a basin its bounce shifts do not leave.  The contact the
+    pixels place there is tried although depths surround it (the track bounces on that plane two
+    frames away), and must put the bounce within a frame and the track within 10 cm."""
+    shot, detections, _ = rally_shot
+    track = smooth_batch(detections, shot.scene)
+    fps = shot.scene.camera.fps
+    wall = [e.t * fps for e in shot.flight.events if e.plane == "front" and 35 < e.t * fps < 50]
+    found = [b.t * fps for b in track.bounces if b.plane == "front" and 35 < b.t * fps < 50]
+    assert len(wall) == 1 and len(found) == 1
+    assert abs(found[0] - wall[0]) < 1.0
+    truth = shot_truth(shot)
+    rows = np.flatnonzero((track.status != "forecast") & (track.frame >= 35) & (track.frame <= 56))
+    at = np.searchsorted(truth.frame, track.frame[rows])
+    assert rows.size == 22 and np.array_equal(truth.frame[at], track.frame[rows])
+    assert np.linalg.norm(track.position[rows] - truth.position[at], axis=1).max() < 0.10
+
+
 @pytest.mark.skipif(not fork_available(), reason="workers are forked on Linux only")
 def test_workers_give_the_same_track_bit_for_bit(rally_shot, monkeypatch) -> None:
     """The trial solves spread over processes change nothing: the same rows, states, covariances,

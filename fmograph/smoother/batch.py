@@ -1020,7 +1020,8 @@ CONTACT_MISS = 0.3
 CONTACT_REACH_STATES = 20
 CONTACT_MAX_NEAR_DEPTHS = 3
 """A contact with this many depths within CONTACT_HALF_WINDOW states is not tried inside a segment:
-the repair is for depthless stretches, and where depth pins the range a re-solve only costs time."""
+the repair is for depthless stretches, and where depth pins the range a re-solve only costs time
+(unless the track bounces on the same plane a few frames away: ``_bounce_misplaced``)."""
 
 
 def _repair_by_contacts(
@@ -1033,22 +1034,40 @@ def _repair_by_contacts(
     window around it: the window re-solved from the flight through the contact (no hit in its
     flight piece), its bounces shifted, and kept where the window and then the whole track score
     better.  A depthless stretch inside a segment with depth elsewhere has the same free range as
-    a depth-poor segment."""
+    a depth-poor segment.
+
+    Where depths surround the contact it is tried only if the track bounces on the same plane a
+    few frames away (``_bounce_misplaced``; CONTACT_STARTS of those too): a far wall's depths are
+    too loose to place its bounce (σ ≈ 0.6 m at 12 m), and a track that bounces two frames early
+    sits tens of centimetres off on both sides of the wall, in a basin that shifting the bounce
+    alone does not leave."""
     depth_state = problem.meas_state[problem.meas_has_depth]
     tried: list[int] = []
+    tried_misplaced: list[int] = []
+    touched: list[tuple[int, int]] = []  # (state, plane) of likelier contacts the track meets
     last = len(problem.t) - 1
     for hypothesis in hypotheses:
-        if hypothesis.chi2_per_dof > CONTACT_MAX_CHI2_PER_DOF or len(tried) == CONTACT_STARTS:
+        if hypothesis.chi2_per_dof > CONTACT_MAX_CHI2_PER_DOF:
+            break
+        if len(tried) == CONTACT_STARTS and len(tried_misplaced) == CONTACT_STARTS:
             break
         k = hypothesis.state
         plane = ctx.surfaces.planes[hypothesis.plane]
         if abs(float(solution.states[k, :3] @ plane.normal) - plane.offset) < CONTACT_MISS:
+            touched.append((k, hypothesis.plane))
             continue
-        if np.count_nonzero(np.abs(depth_state - k) <= CONTACT_HALF_WINDOW) >= CONTACT_MAX_NEAR_DEPTHS:
-            continue  # depths around it already pin the range there
-        if any(abs(k - other) < CONTACT_SEPARATION for other in tried):
+        ranged = np.count_nonzero(np.abs(depth_state - k) <= CONTACT_HALF_WINDOW) >= CONTACT_MAX_NEAR_DEPTHS
+        budget = tried_misplaced if ranged else tried
+        if len(budget) == CONTACT_STARTS:
             continue
-        tried.append(k)
+        if ranged and not (
+            _bounce_misplaced(solution, k, hypothesis.plane)
+            and not any(p == hypothesis.plane and abs(j - k) <= CONTACT_SEPARATION for j, p in touched)
+        ):
+            continue  # depths around it pin the range, or a likelier contact agrees with the track
+        if any(abs(k - other) < CONTACT_SEPARATION for other in (*tried, *tried_misplaced)):
+            continue
+        budget.append(k)
         a, b = max(0, k - CONTACT_REACH_STATES), min(last, k + CONTACT_REACH_STATES)
         windowed = _current_window(problem, solution, a, b)
         if windowed is None:
@@ -1066,6 +1085,14 @@ def _repair_by_contacts(
         plan.kinds[a:b] = trial.kinds
         solution = _with_hits(problem, solution, plan)
     return solution
+
+
+def _bounce_misplaced(solution: SegmentSolution, k: int, plane: int) -> bool:
+    """Whether the track bounces on ``plane`` 2 to CONTACT_SEPARATION intervals from interval k
+    and not in k or next to it (there the two contacts agree within a frame)."""
+    bounces = np.flatnonzero((solution.kinds == BOUNCE) & (solution.planes == plane))
+    apart = np.abs(bounces - k)
+    return bool(np.any(apart <= CONTACT_SEPARATION) and not np.any(apart <= 1))
 
 
 def _segment_contacts(
