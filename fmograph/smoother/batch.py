@@ -1018,6 +1018,11 @@ def _contact_searched(
 CONTACT_MISS = 0.3
 """m: a track this far from a hypothesised contact's plane at its state does not touch it there."""
 CONTACT_REACH_STATES = 20
+CONTACT_REPAIRS = 8
+"""Contacts a segment's track is re-solved through, of each kind (in depthless stretches; misplaced).
+With the sensor's dropout a rally's likeliest hypotheses include floor contacts of the slow, far
+ball that the track already meets or that lose: 4 let two of 40 rallies keep a missed wall
+contact (28.8 and 12.4 cm, 24.9 and 7.4 with 8), for 2 % more solved states."""
 CONTACT_MAX_NEAR_DEPTHS = 3
 """A contact with this many depths within CONTACT_HALF_WINDOW states is not tried inside a segment:
 the repair is for depthless stretches, and where depth pins the range a re-solve only costs time
@@ -1037,7 +1042,7 @@ def _repair_by_contacts(
     a depth-poor segment.
 
     Where depths surround the contact it is tried only if the track bounces on the same plane a
-    few frames away (``_bounce_misplaced``; CONTACT_STARTS of those too): a far wall's depths are
+    few frames away (``_bounce_misplaced``; CONTACT_REPAIRS of each kind): a far wall's depths are
     too loose to place its bounce (σ ≈ 0.6 m at 12 m), and a track that bounces two frames early
     sits tens of centimetres off on both sides of the wall, in a basin that shifting the bounce
     alone does not leave."""
@@ -1049,7 +1054,7 @@ def _repair_by_contacts(
     for hypothesis in hypotheses:
         if hypothesis.chi2_per_dof > CONTACT_MAX_CHI2_PER_DOF:
             break
-        if len(tried) == CONTACT_STARTS and len(tried_misplaced) == CONTACT_STARTS:
+        if len(tried) == CONTACT_REPAIRS and len(tried_misplaced) == CONTACT_REPAIRS:
             break
         k = hypothesis.state
         plane = ctx.surfaces.planes[hypothesis.plane]
@@ -1058,7 +1063,7 @@ def _repair_by_contacts(
             continue
         ranged = np.count_nonzero(np.abs(depth_state - k) <= CONTACT_HALF_WINDOW) >= CONTACT_MAX_NEAR_DEPTHS
         budget = tried_misplaced if ranged else tried
-        if len(budget) == CONTACT_STARTS:
+        if len(budget) == CONTACT_REPAIRS:
             continue
         if ranged and not (
             _bounce_misplaced(solution, k, hypothesis.plane)
