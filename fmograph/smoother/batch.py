@@ -1020,9 +1020,8 @@ CONTACT_MISS = 0.3
 CONTACT_REACH_STATES = 20
 CONTACT_REPAIRS = 8
 """Contacts a segment's track is re-solved through, of each kind (in depthless stretches; misplaced).
-With the sensor's dropout a rally's likeliest hypotheses include floor contacts of the slow, far
-ball that the track already meets or that lose: 4 let two of 40 rallies keep a missed wall
-contact (28.8 and 12.4 cm, 24.9 and 7.4 with 8), for 2 % more solved states."""
+With the sensor's dropout, 4 left two of 40 rallies (seeds 0–19) without the lower-ranked contact
+that repairs them (28.8 and 12.4 cm; 24.9 and 7.4 with 8), for 2 % more solved states."""
 CONTACT_MAX_NEAR_DEPTHS = 3
 """A contact with this many depths within CONTACT_HALF_WINDOW states is not tried inside a segment:
 the repair is for depthless stretches, and where depth pins the range a re-solve only costs time
