@@ -1081,7 +1081,9 @@ def _repair_by_contacts(
         trial_kinds = _contact_kinds(solution.kinds, piece)[a:b]
         start = _contact_flight(ctx, problem.t, solution.states, hypothesis, piece)[a : b + 1]
         current, trial = _solve_all([current_job, _job(local, start, trial_kinds, continued=True)])
-        trial, trial_score = _shifted_bounces(local, trial, trial_kinds)
+        # Around a misplaced bounce only the bounces beside it are shifted: shifting every bounce in
+        # the window cost scenario 3 about 40 % more time and repaired no more of 240 runs.
+        trial, trial_score = _shifted_bounces(local, trial, trial_kinds, near=k - a if ranged else None)
         if trial_score > _scored(local, current)[0] - CONTACT_MIN_GAIN:
             continue
         plan = _HitPlan.start(solution)
@@ -1167,9 +1169,10 @@ BOUNCE_SHIFTS = (-2, -1, 1, 2)
 
 
 def _shifted_bounces(
-    problem: SegmentProblem, solution: SegmentSolution, kinds: np.ndarray
+    problem: SegmentProblem, solution: SegmentSolution, kinds: np.ndarray, near: int | None = None
 ) -> tuple[SegmentSolution, float]:
-    """Each bounce moved up to two intervals either way, kept where the track then scores better.
+    """Each bounce (with ``near``: each within CONTACT_SEPARATION intervals of interval ``near``)
+    moved up to two intervals either way, kept where the track then scores better.
 
     The solver moves a bounce to a neighbouring interval only while the contact drifts there; a
     start far from the track can leave a wall contact a few frames off with the flight bent
@@ -1177,6 +1180,8 @@ def _shifted_bounces(
     best, best_score = solution, _scored(problem, solution)[0]
     for interval in np.flatnonzero(solution.planes != NO_PLANE):
         if best.planes[interval] == NO_PLANE:
+            continue
+        if near is not None and abs(interval - near) > CONTACT_SEPARATION:
             continue
         moved, moved_score = None, best_score
         jobs = []
