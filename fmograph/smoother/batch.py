@@ -1064,10 +1064,8 @@ def _repair_by_contacts(
         budget = tried_misplaced if ranged else tried
         if len(budget) == CONTACT_REPAIRS:
             continue
-        if ranged and not (
-            _bounce_misplaced(solution, k, hypothesis.plane)
-            and not any(p == hypothesis.plane and abs(j - k) <= CONTACT_SEPARATION for j, p in touched)
-        ):
+        agreeing = any(p == hypothesis.plane and abs(j - k) <= CONTACT_SEPARATION for j, p in touched)
+        if ranged and (agreeing or not _bounce_misplaced(solution, k, hypothesis.plane)):
             continue  # depths around it pin the range, or a likelier contact agrees with the track
         if any(abs(k - other) < CONTACT_SEPARATION for other in (*tried, *tried_misplaced)):
             continue
