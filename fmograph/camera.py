@@ -7,6 +7,7 @@ frame (what an RGB-D camera such as the ZED reports per pixel).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from math import inf, nan
 
 import cv2
 import numpy as np
@@ -116,6 +117,50 @@ def background_depth(scene: Scene, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return first_plane_depth(rays_cam, scene.rotation, scene.translation, normals, offsets, extents)
 
 
+class PixelBackground:
+    """``background_depth`` one pixel at a time, in plain floats: the online smoother asks it for
+    the one or two detections with a depth in each frame, where numpy's cost per call (~40 µs
+    for one pixel) is most of the time.  The same planes, extents and order; agrees to rounding."""
+
+    def __init__(self, scene: Scene) -> None:
+        cam = scene.camera
+        self._intrinsics = (cam.fx, cam.fy, cam.cx, cam.cy)
+        self._rotation = tuple(tuple(row) for row in np.asarray(scene.rotation, dtype=float).tolist())
+        self._translation = tuple(np.asarray(scene.translation, dtype=float).tolist())
+        radius = scene.ball.radius
+        self._planes = tuple(
+            (
+                *np.asarray(plane.normal, dtype=float).tolist(),
+                plane.offset - float(np.asarray(plane.normal, dtype=float) @ scene.translation),
+                None if plane.extent is None else np.asarray(plane.extent - radius * plane.normal).tolist(),
+            )
+            for plane in scene.planes
+        )
+
+    def __call__(self, u: float, v: float) -> float:
+        """z-depth of the first plane behind the (undistorted) pixel, NaN if none."""
+        fx, fy, cx, cy = self._intrinsics
+        x, y = (u - cx) / fx, (v - cy) / fy
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._rotation
+        rx, ry, rz = r00 * x + r01 * y + r02, r10 * x + r11 * y + r12, r20 * x + r21 * y + r22
+        best = inf
+        for nx, ny, nz, gap, extent in self._planes:
+            approach = rx * nx + ry * ny + rz * nz
+            if not approach < 0.0:
+                continue
+            reach = gap / approach
+            if not 0.0 < reach < best:
+                continue
+            if extent is not None:
+                tx, ty, tz = self._translation
+                point = (tx + reach * rx, ty + reach * ry, tz + reach * rz)
+                lower, upper = extent
+                if not all(a <= value <= b for a, value, b in zip(lower, point, upper, strict=True)):
+                    continue
+            best = reach
+        return best if best < inf else nan
+
+
 def first_plane_depth(
     rays_cam: np.ndarray,
     rotation: np.ndarray,
@@ -129,16 +174,17 @@ def first_plane_depth(
     ``rotation``); NaN where it meets none.  ``extents`` (per plane, None for none): a plane with
     one is met only where the meeting point lies in that (2, 3) world box."""
     rays = rays_cam @ rotation.T  # z-depth 1 along each ray, in the world frame
-    depth = np.full(rays.shape[:-1], np.inf)
-    extents = extents if extents is not None else [None] * len(offsets)
-    for normal, offset, extent in zip(normals, offsets, extents, strict=True):
-        approach = rays @ normal
-        gap = offset - float(normal @ translation)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            reach = gap / approach
-        hit = (approach < 0) & (reach > 0)
+    normals = np.asarray(normals, dtype=float).reshape(-1, 3)
+    # Every plane at once (one product, not a loop of small ones: the online smoother asks this
+    # for one or two rays a frame); the same numbers as plane by plane.
+    approach = rays @ normals.T  # (…, P)
+    gap = np.asarray(offsets, dtype=float) - normals @ translation
+    with np.errstate(divide="ignore", invalid="ignore"):
+        reach = gap / approach
+    hit = (approach < 0) & (reach > 0)
+    for plane, extent in enumerate(extents or ()):
         if extent is not None:
-            point = translation + np.where(hit, reach, 0.0)[..., None] * rays
-            hit &= in_box(point, extent)
-        depth = np.where(hit & (reach < depth), reach, depth)
+            point = translation + np.where(hit[..., plane], reach[..., plane], 0.0)[..., None] * rays
+            hit[..., plane] &= in_box(point, extent)
+    depth = np.where(hit, reach, np.inf).min(axis=-1, initial=np.inf)
     return np.where(np.isfinite(depth), depth, np.nan)

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 from fmograph.errors import InputError
 from fmograph.model import Detections, Scene, Track
 
@@ -184,6 +186,12 @@ def track_recording(
     finally:
         source.close()  # stops the decoding threads if the detector gave up early
     detected = time.perf_counter()
+    # A frame that timestamps.csv leaves out has no time (the sync summary lists it): its
+    # detections cannot be placed on the track's timeline, so they are dropped and counted.
+    timed = np.isfinite(np.asarray(detections.t, dtype=float))
+    untimed = int(np.count_nonzero(~timed))
+    if untimed:
+        detections = detections.subset(timed)
     track = smooth(detections, scene, mode=mode, forecast=forecast, workers=workers)
     smoothed = time.perf_counter()
     if out is not None:
@@ -202,6 +210,8 @@ def track_recording(
         "total": finished - started,
     }
     skipped = dict(getattr(found.last_report, "rejected", {}))
+    if untimed:
+        skipped["no_timestamp"] = untimed
     if track.verdicts is not None:
         skipped.update({f"smoother_{k}": v for k, v in track.verdicts.counts().items() if k != "accepted"})
     return TrackResult(

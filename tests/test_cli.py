@@ -132,6 +132,17 @@ def test_bad_json_and_missing_file_exit_2(inputs: dict[str, Path], tmp_path: Pat
     assert result.stderr.strip() == "fmograph: no_such_track.csv: No such file or directory"
 
 
+def test_a_broken_video_is_one_line_without_ffmpegs_own_log(inputs: dict[str, Path], tmp_path: Path) -> None:
+    (tmp_path / "rec").mkdir()
+    (tmp_path / "rec" / "rgb.mp4").write_bytes(b"\x00" * 1000)  # FFmpeg logs "moov atom not found"
+    result = run_cli(
+        "track", "rec", "--scene", "scene.json", "--out", "track.csv", "--no-progress", cwd=tmp_path
+    )  # fmt: skip
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip().splitlines() == ["fmograph: rec/rgb.mp4: field 'rgb': cannot open the video "
+                                                  "(not a video, or no decoder)"]  # fmt: skip
+
+
 def test_a_failed_run_leaves_no_partial_output(inputs: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "track.csv"
     out.write_text("previous result\n")

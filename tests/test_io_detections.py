@@ -125,6 +125,7 @@ def test_no_t_column_and_no_fps(tmp_path: Path) -> None:
 def test_time_must_increase_with_frame(tmp_path: Path) -> None:
     error = error_of(write(tmp_path, "frame,t,u,v\n0,0.5,1,1\n1,0.5,1,1\n"))
     assert (error.line, error.field) == (3, "t")
+    assert error.message.endswith("must increase with frame: 0.5 after 0.5")  # plain numbers, no numpy reprs
 
 
 def test_empty_file_and_header_only(tmp_path: Path) -> None:

@@ -200,6 +200,23 @@ def test_unreadable_images_raise_input_error(tmp_path: Path) -> None:
         read_recording(wrong_size)
 
 
+def test_a_frame_of_another_size_in_the_middle_names_its_file(tmp_path: Path) -> None:
+    """The sizes are checked on every frame, not only the first (a 100x100 depth frame among
+    48x32 ones was an internal error in the detector)."""
+    for index in range(3):
+        _write_rgb(tmp_path / "rec" / "rgb" / f"{index:06d}.png", index)
+        _write_depth_png(tmp_path / "rec" / "depth" / f"{index:06d}.png", 3.0, 1000.0)
+    cv2.imwrite(str(tmp_path / "rec" / "depth" / "000001.png"), np.ones((100, 100), np.uint16))
+    with pytest.raises(InputError, match="depth is 100x100 but the colour frames are 48x32") as caught:
+        list(read_recording(tmp_path / "rec").frames())
+    assert caught.value.path.endswith("000001.png") and caught.value.field == "depth"
+    cv2.imwrite(str(tmp_path / "rec" / "depth" / "000001.png"), np.ones((32, 48), np.uint16))
+    cv2.imwrite(str(tmp_path / "rec" / "rgb" / "000002.png"), np.zeros((40, 40, 3), np.uint8))
+    with pytest.raises(InputError, match="colour frame is 40x40 but the first is 48x32") as caught:
+        list(read_recording(tmp_path / "rec").frames())
+    assert caught.value.path.endswith("000002.png") and caught.value.field == "rgb"
+
+
 @pytest.mark.parametrize(
     ("line", "field", "message"),
     [

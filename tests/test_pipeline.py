@@ -74,3 +74,23 @@ def test_a_broken_depth_image_is_an_input_error(recording_folder: Path, tmp_path
     assert indices == [0, 1, 2, 3, 4]  # the frames before the broken one still arrive
     with pytest.raises(InputError, match="depth"):
         track_recording(broken)
+
+
+def test_detections_in_frames_without_a_timestamp_are_dropped_and_counted(
+    recording_folder: Path, tmp_path: Path
+) -> None:
+    """A timestamps.csv that stops early: the untimed frames' detections cannot be placed in
+    time (they sent the smoother a negative dt, an internal error); they are counted instead."""
+    import shutil
+
+    partial = tmp_path / "partial"
+    shutil.copytree(recording_folder, partial)
+    lines = (partial / "timestamps.csv").read_text().splitlines()
+    (partial / "timestamps.csv").write_text("\n".join(lines[:16]) + "\n")  # frames 0–14
+    result = track_recording(partial)
+    whole = track_recording(recording_folder)
+    assert np.all(result.detections.frame <= 14) and np.isfinite(result.detections.t).all()
+    dropped = int(np.count_nonzero(whole.detections.frame > 14))
+    assert dropped > 0 and result.skipped["no_timestamp"] == dropped
+    assert "frames without timestamp" in result.sync_summary
+    assert len(result.track) > 0 and np.all(result.track.frame[result.track.status != "forecast"] <= 14)

@@ -142,7 +142,7 @@ def _check_times(table: CsvTable, frame: np.ndarray, t: np.ndarray) -> None:
     if bad.size:
         row = int(bad[0]) + 1
         what = "must increase with frame" if frame[row] != frame[row - 1] else "differs within one frame"
-        raise table.error(row, "t", f"{what}: {t[row]!r} after {t[row - 1]!r}")
+        raise table.error(row, "t", f"{what}: {float(t[row])!r} after {float(t[row - 1])!r}")
 
 
 def _from_fmograph_table(table: CsvTable, fps: float | None) -> Detections:

@@ -172,6 +172,8 @@ class ImageFrames:
     paths: tuple[str, ...]
     kind: Literal["rgb", "depth"]
     metres_per_unit: float = MILLIMETRE
+    size: tuple[int, int] | None = None
+    """(height, width) every frame must have (the colour frames'); None: not checked."""
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -182,9 +184,11 @@ class ImageFrames:
 
     def read(self, index: int) -> np.ndarray:
         path = self.paths[index]
-        if self.kind == "rgb":
-            return read_rgb_image(path)
-        return read_depth_image(path, self.metres_per_unit)
+        image = read_rgb_image(path) if self.kind == "rgb" else read_depth_image(path, self.metres_per_unit)
+        if self.size is not None and tuple(image.shape[:2]) != tuple(self.size):
+            # One odd frame in the middle of a recording, not only the first (checked on opening).
+            raise _size_error(path, self.kind, image.shape[:2], self.size)
+        return image
 
 
 @dataclass(frozen=True)
@@ -358,8 +362,8 @@ def _read_folder(folder: Path) -> Recording:
         rgb_frames = np.arange(len(rgb_source), dtype=np.int64)
     elif has_images:
         rgb_files, rgb_frames = _numbered_files(rgb_folder, RGB_SUFFIXES, "rgb")
-        rgb_source = ImageFrames(tuple(str(p) for p in rgb_files), "rgb")
-        rgb_size = rgb_source.read(0).shape[:2]
+        rgb_size = read_rgb_image(rgb_files[0]).shape[:2]
+        rgb_source = ImageFrames(tuple(str(p) for p in rgb_files), "rgb", size=rgb_size)
     else:
         raise InputError(folder, None, "rgb", "no colour frames: expected rgb.mp4 or rgb/*.png|jpg")
 
@@ -429,20 +433,16 @@ def _folder_depth(
     files, frames, encoding = (png_files, png_frames, "png") if png_files else (npy_files, npy_frames, "npy")
     if not files:
         return None, np.zeros(0, dtype=np.int64), None
-    source = ImageFrames(tuple(str(p) for p in files), "depth", MILLIMETRE)
-    _check_size(source, rgb_size)
+    source = ImageFrames(tuple(str(p) for p in files), "depth", MILLIMETRE, size=tuple(rgb_size))
+    source.read(0)  # a recording whose depth has another size fails on opening
     return source, frames, encoding  # type: ignore[return-value]
 
 
-def _check_size(depth: ImageFrames, rgb_size: tuple[int, int]) -> None:
-    shape = depth.read(0).shape
-    if tuple(shape) != tuple(rgb_size):
-        raise InputError(
-            depth.paths[0],
-            None,
-            "depth",
-            f"depth is {shape[1]}x{shape[0]} but the colour frames are {rgb_size[1]}x{rgb_size[0]}",
-        )
+def _size_error(path: str, kind: str, shape: tuple[int, ...], expected: tuple[int, int]) -> InputError:
+    what = "depth is" if kind == "depth" else "this colour frame is"
+    first = "the colour frames are" if kind == "depth" else "the first is"
+    sizes = f"{shape[1]}x{shape[0]} but {first} {expected[1]}x{expected[0]}"
+    return InputError(path, None, kind, f"{what} {sizes}")
 
 
 # ------------------------------------------------------------------------------------------
@@ -532,10 +532,13 @@ def _read_tum(folder: Path, tolerance: float) -> Recording:
         depth_times, depth_files = read_tum_list(depth_list)
     else:
         depth_times, depth_files = np.zeros(0), ()
-    rgb_source = ImageFrames(rgb_files, "rgb")
-    depth_source = ImageFrames(depth_files, "depth", 1.0 / TUM_DEPTH_SCALE) if depth_files else None
+    first = read_rgb_image(rgb_files[0]).shape[:2]
+    rgb_source = ImageFrames(rgb_files, "rgb", size=first)
+    depth_source = None
+    if depth_files:
+        depth_source = ImageFrames(depth_files, "depth", 1.0 / TUM_DEPTH_SCALE, size=first)
     if depth_source is not None:
-        _check_size(depth_source, rgb_source.read(0).shape[:2])
+        depth_source.read(0)  # a recording whose depth has another size fails on opening
     pairs = pair_by_time(rgb_times, depth_times, tolerance)
     paired_depth = set(pairs[:, 1].tolist())
     offsets = np.abs(rgb_times[pairs[:, 0]] - depth_times[pairs[:, 1]]) if pairs.size else np.zeros(0)

@@ -65,11 +65,11 @@ def read_detection_stream(handle: TextIO, fps: float, path: str = STREAM_NAME) -
         row = _parse_row(table, fps)
         frame, t = int(row[0]), row[1]
         if rows and t != rows[-1][1]:
-            raise table.error(0, "t", f"differs within one frame: {t!r} after {rows[-1][1]!r}")
+            raise table.error(0, "t", f"differs within one frame: {float(t)!r} after {float(rows[-1][1])!r}")
         if not rows and frame <= done_frame:
             raise table.error(0, "frame", f"frames not sorted: {frame} after {done_frame} was complete")
         if not rows and t <= done_t:
-            raise table.error(0, "t", f"must increase with frame: {t!r} after {done_t!r}")
+            raise table.error(0, "t", f"must increase with frame: {float(t)!r} after {float(done_t)!r}")
         key = tuple(cell.strip() for cell in fields)
         if key in seen:
             raise table.error(0, None, "duplicate of an earlier row of the same frame")

@@ -36,10 +36,12 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
+from math import isfinite, nan
 from typing import Literal
 
 import numpy as np
 
+from fmograph.camera import PixelBackground
 from fmograph.errors import InputError
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Scene, Track
 from fmograph.smoother.filter import (
@@ -72,6 +74,7 @@ from fmograph.smoother.setup import (
     frame_times,
     pinhole_rig,
     prepare_measurements,
+    without_depths_beyond,
 )
 
 OnlineOutput = Literal["lagged", "filtered"]
@@ -245,7 +248,8 @@ class _Shadow:
 
 
 def _observation(meas: Measurements, index: int, use_depth: bool, mahalanobis: float) -> Observation:
-    has_depth = bool(np.isfinite(meas.depth[index]))
+    discarded = meas.depth_discarded is not None and bool(meas.depth_discarded[index])
+    has_depth = discarded or bool(np.isfinite(meas.depth[index]))
     return Observation(
         candidate=index,
         uv=meas.uv[index].copy(),
@@ -392,12 +396,14 @@ class OnlineSmoother:
         self._forecaster = _Forecaster(FastForecaster(model, surfaces, self.options), frame_period)
         # As the batch filter: a new track replaces one that has not seen the ball for this long.
         self._switch_after = self.options.confirm_window * frame_period
-        # The background depth behind each detection serves the batch smoother's depth-bleed test
-        # only; without planes prepare_measurements skips it (a third of its time per frame).
+        # The surface depth behind each detection serves the batch smoother's depth-bleed test;
+        # here only depths are checked against it, in plain floats (prepare_measurements' numpy
+        # path is a third of its time per frame).
         self._measurement_scene = replace(scene, planes=())
         self._no_measurements = prepare_measurements(
             Detections.empty(), self._measurement_scene, self.options
         )
+        self._background = PixelBackground(scene) if scene.planes else None
         self._window: TrackWindow | None = None
         self._tentatives: list[_Tentative] = []
         # The track's detector confidences over its last frames (None: a frame without one).
@@ -536,7 +542,14 @@ class OnlineSmoother:
     def _measurements(self, candidates: Detections) -> Measurements:
         if not len(candidates):
             return self._no_measurements
-        return prepare_measurements(candidates, self._measurement_scene, self.options)
+        meas = prepare_measurements(candidates, self._measurement_scene, self.options)
+        if self._background is None:
+            return meas
+        surface = [
+            self._background(u, v) if isfinite(depth) else nan
+            for (u, v), depth in zip(meas.uv.tolist(), meas.depth.tolist(), strict=True)
+        ]
+        return without_depths_beyond(meas, np.array(surface), self.options)
 
     def _track_confidence(self) -> float:
         """Mean detector confidence of the track's detections in its last ``confirm_window`` frames."""
@@ -747,7 +760,7 @@ def smooth_online(
     if online_output not in ONLINE_OUTPUTS:
         raise ValueError(f"online_output must be one of {', '.join(ONLINE_OUTPUTS)}, got {online_output!r}")
     smoother = OnlineSmoother(scene, lag, options)
-    recorder = _Recorder(len(detections), online_output)
+    recorder = _Recorder(np.asarray(detections.has_depth), online_output)
     for frame, t, rows in replay_frames(detections, scene.camera.fps):
         estimate = smoother.update(frame, t, detections.subset(rows))
         recorder.add(estimate, rows)
@@ -781,7 +794,9 @@ def replay_frames(detections: Detections, fps: float) -> Iterator[tuple[int, flo
 class _Recorder:
     """Collects the rows one output mode writes, the final bounces and the per-detection verdicts."""
 
-    def __init__(self, rows: int, output: OnlineOutput) -> None:
+    def __init__(self, has_depth: np.ndarray, output: OnlineOutput) -> None:
+        rows = has_depth.shape[0]
+        self.has_depth = has_depth
         self.output = output
         self.states: list[StateEstimate] = []
         self.bounces: list[BounceEvent] = []
@@ -828,7 +843,8 @@ class _Recorder:
             depth_accepted[row] = state.depth_used
             mahalanobis[row] = state.mahalanobis
             if reason[row] not in (ACCEPTED, DEPTH_ONLY):
-                reason[row] = ACCEPTED  # a tentative hypothesis' detection, accepted at confirmation
+                # A tentative hypothesis' detection, accepted at confirmation.
+                reason[row] = DEPTH_ONLY if self.has_depth[row] and not state.depth_used else ACCEPTED
         reason[~accepted & np.isin(reason, [ACCEPTED, DEPTH_ONLY])] = OUTSIDE_TRACK
         for _, frame, candidate in self.withdrawn:
             row = self.row_of[(frame, candidate)]

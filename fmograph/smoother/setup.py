@@ -66,6 +66,9 @@ class Measurements:
     """z-depth of the court surface behind each detection (NaN: none), for depth-bleed tests."""
     box_min: np.ndarray | None = None
     """The box's smaller side (px, NaN unknown): ≈ the ball's diameter even when blurred."""
+    depth_discarded: np.ndarray | None = None
+    """Rows whose reported depth lies behind the court surface (``beyond_surface``): NaN in
+    ``depth``, counted as a dropped depth (the pixel is kept); None: no such row."""
 
     def __len__(self) -> int:
         return int(self.row.shape[0])
@@ -108,14 +111,34 @@ def measurement_depth_sigma(
     return np.where(usable, np.fmax(reported, REPORTED_DEPTH_SIGMA_FLOOR * prior), prior)
 
 
+BEYOND_SURFACE_SIGMAS = 3.0
+"""A depth farther than the surface behind its pixel by more than this many σ (the options'
+σ(z) at that surface) is no reading of the ball nor of the surface."""
+
+
+def beyond_surface(depth: np.ndarray, background: np.ndarray, options: SmootherOptions) -> np.ndarray:
+    """Which depths lie behind the court surface their ray meets first, beyond its noise.
+
+    The ball is in front of that surface and a sensor that loses the ball reads the surface
+    (a bleed), so a reading far behind it is neither: a sensor's "no data" value (65.535 m from
+    16-bit millimetres), a match through a glass wall, a reflection.  σ is taken at the surface,
+    not at the reading: σ(z) = a + b·z² at a reading of 65 m is 17 m and would let the reading
+    through any gate.  No surface behind the pixel (NaN) rules nothing out."""
+    sigma = options.depth_sigma_base + options.depth_sigma_per_m2 * background**2
+    return np.asarray(depth > background + BEYOND_SURFACE_SIGMAS * sigma)  # False where either is NaN
+
+
 def prepare_measurements(detections: Detections, scene: Scene, options: SmootherOptions) -> Measurements:
+    """Undistorted pixels, σs, the court surface behind each detection, and the depths the
+    smoothers may use (those behind that surface dropped: ``without_depths_beyond``)."""
     u, v = undistort_pixels(scene.camera, detections.u, detections.v)
     box = np.fmax(detections.w, detections.h)
     box = np.where(np.isfinite(box), box, 0.0)
     pixel_sigma = np.hypot(options.pixel_sigma, options.pixel_sigma_per_box_px * box)
     depth = np.where(detections.has_depth, detections.depth, np.nan)
     depth_sigma = measurement_depth_sigma(detections, depth, options)
-    return Measurements(
+    background = background_depth(scene, u, v) if scene.planes else np.full(len(detections), np.nan)
+    meas = Measurements(
         row=np.arange(len(detections)),
         frame=np.asarray(detections.frame),
         t=np.asarray(detections.t, dtype=float),
@@ -124,8 +147,23 @@ def prepare_measurements(detections: Detections, scene: Scene, options: Smoother
         pixel_sigma=pixel_sigma,
         depth_sigma=depth_sigma,
         conf=np.asarray(detections.conf, dtype=float),
-        background=background_depth(scene, u, v) if scene.planes else np.full(len(detections), np.nan),
+        background=background,
         box_min=np.fmin(np.asarray(detections.w, float), np.asarray(detections.h, float)),
+    )
+    return without_depths_beyond(meas, background, options) if scene.planes else meas
+
+
+def without_depths_beyond(meas: Measurements, surface: np.ndarray, options: SmootherOptions) -> Measurements:
+    """``meas`` with the depths that lie behind ``surface`` (z-depth per row, NaN: none) beyond
+    its noise (``beyond_surface``) dropped: NaN, and flagged in ``depth_discarded``."""
+    discarded = beyond_surface(meas.depth, surface, options)
+    if not discarded.any():
+        return meas
+    return replace(
+        meas,
+        depth=np.where(discarded, np.nan, meas.depth),
+        depth_sigma=np.where(discarded, np.nan, meas.depth_sigma),
+        depth_discarded=discarded,
     )
 
 
