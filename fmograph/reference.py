@@ -44,6 +44,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from fmograph.camera import centre_depth_from_surface, project, undistort_pixels, unproject
+from fmograph.errors import InputError
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Plane, Scene, Track
 
 
@@ -198,7 +199,8 @@ def _frame_times(detections: Detections) -> tuple[np.ndarray, np.ndarray]:
     frames, first = np.unique(detections.frame, return_index=True)
     times = detections.t[first]
     if frames.size > 1 and np.any(np.diff(times) <= 0):
-        raise ValueError("detection times must increase with the frame number")
+        bad = int(frames[1:][np.diff(times) <= 0][0])
+        raise InputError("detections", None, "t", f"times must increase with the frame number (frame {bad})")
     return frames, times
 
 

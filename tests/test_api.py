@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import fmograph
+from fmograph.errors import InputError
 from fmograph.io.track import TRACK_COLUMNS
 from fmograph.model import BounceEvent, Track
 from fmograph.reference import ReferenceParams
@@ -160,3 +161,21 @@ def test_readers_and_evaluate_roundtrip(shot: SimulatedShot, tmp_path: Path) -> 
     assert 0 < metrics["ade_m"] < 0.2 and metrics["coverage_visible"] > 0.8
     with pytest.raises(fmograph.errors.InputError):
         fmograph.read_recording(tmp_path / "missing")
+
+
+@pytest.mark.parametrize("mode", ["batch", "online", "reference"])
+@pytest.mark.parametrize(
+    ("column", "value", "message"),
+    [("t", np.nan, "must be finite"), ("u", np.inf, "must be finite"), ("conf", np.nan, "must be finite"),
+     ("conf", -0.5, "must not be negative")],
+)  # fmt: skip
+def test_rows_without_a_time_pixel_or_confidence_are_bad_input(
+    shot: SimulatedShot, mode: str, column: str, value: float, message: str
+) -> None:
+    """Arrays built in memory are checked as a file's reader checks them: a NaN time was a numpy
+    error deep in the batch smoother, a NaN or negative confidence an empty batch track."""
+    detections, _ = detections_from_truth(shot, seed=0)
+    spoilt = np.asarray(getattr(detections, column), dtype=float).copy()
+    spoilt[3] = value
+    with pytest.raises(InputError, match=f"field '{column}': {message} \\(row 3"):
+        fmograph.smooth(replace(detections, **{column: spoilt}), shot.scene, mode=mode)

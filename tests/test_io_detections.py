@@ -128,6 +128,17 @@ def test_time_must_increase_with_frame(tmp_path: Path) -> None:
     assert error.message.endswith("must increase with frame: 0.5 after 0.5")  # plain numbers, no numpy reprs
 
 
+@pytest.mark.parametrize(("cell", "message"), [("-0.5", "must not be negative (-0.5)"), ("nan", "finite")])
+@pytest.mark.parametrize("name", ["det.csv", "det.txt"])
+def test_a_confidence_must_be_a_score(tmp_path: Path, name: str, cell: str, message: str) -> None:
+    """A NaN or negative conf left the batch smoother without any track (its confidence rules
+    compare means of them); the file and line are named instead, in both formats."""
+    csv = f"frame,u,v,conf\n0,1,1,0.5\n1,2,2,{cell}\n"
+    mot = f"0,-1,0,0,4,4,0.5\n1,-1,1,1,4,4,{cell}\n"
+    error = error_of(write(tmp_path, csv if name == "det.csv" else mot, name), fps=60.0)
+    assert (error.line, error.field) == (3 if name == "det.csv" else 2, "conf") and message in error.message
+
+
 def test_empty_file_and_header_only(tmp_path: Path) -> None:
     assert "empty file" in error_of(write(tmp_path, "\n\n")).message
     assert len(read_detections(write(tmp_path, "frame,u,v\n"), fps=60.0)) == 0

@@ -153,7 +153,7 @@ def _from_fmograph_table(table: CsvTable, fps: float | None) -> Detections:
     nan = np.full(len(table), np.nan)
     w = table.floats("w", empty=np.nan) if table.has("w") else nan
     h = table.floats("h", empty=np.nan) if table.has("h") else nan
-    conf = table.floats("conf", empty=1.0) if table.has("conf") else np.ones(len(table))
+    conf = confidence_column(table) if table.has("conf") else np.ones(len(table))
     depth = _depth(table)
     depth_sigma = _depth_sigma(table, depth)
     t = _times(table, frame, fps)
@@ -162,13 +162,25 @@ def _from_fmograph_table(table: CsvTable, fps: float | None) -> Detections:
     return Detections(frame=frame, t=t, u=u, v=v, w=w, h=h, conf=conf, depth=depth, depth_sigma=depth_sigma)
 
 
+def confidence_column(table: CsvTable) -> np.ndarray:
+    """The ``conf`` column (1 where empty): a detector's score in [0, 1], so a finite number and not
+    negative (a raw score such as an SVM margin needs rescaling first)."""
+    conf = table.floats("conf", empty=1.0, finite=True)
+    negative = np.flatnonzero(conf < 0)
+    if negative.size:
+        row = int(negative[0])
+        message = f"a detector score must not be negative ({float(conf[row])!r}); rescale it to [0, 1]"
+        raise table.error(row, "conf", message)
+    return conf
+
+
 def _from_mot_table(table: CsvTable, fps: float | None) -> Detections:
     frame = table.integers("frame")
     left = table.floats("left", finite=True)
     top = table.floats("top", finite=True)
     width = table.floats("width", finite=True)
     height = table.floats("height", finite=True)
-    conf = table.floats("conf", empty=1.0)
+    conf = confidence_column(table)
     ids = table.floats("id", empty=-1.0)
     u = left + width / 2.0
     v = top + height / 2.0

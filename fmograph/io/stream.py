@@ -22,7 +22,7 @@ import numpy as np
 
 from fmograph.errors import InputError
 from fmograph.io.csvtable import CsvTable, format_column, normalise_name
-from fmograph.io.detections import REQUIRED_COLUMNS
+from fmograph.io.detections import REQUIRED_COLUMNS, confidence_column
 from fmograph.io.track import TRACK_COLUMNS, track_columns
 from fmograph.model import Detections, Scene, Track
 
@@ -129,7 +129,7 @@ def _parse_row(table: CsvTable, fps: float) -> tuple[float, ...]:
         v,
         optional("w", math.nan),
         optional("h", math.nan),
-        optional("conf", 1.0),
+        float(confidence_column(table)[0]) if table.has("conf") else 1.0,
         depth,
     )
 

@@ -7,6 +7,9 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
+
+from fmograph.errors import InputError
 from fmograph.model import Detections, Scene, Track
 
 Mode = Literal["batch", "online", "reference"]
@@ -36,6 +39,7 @@ def smooth(
     >>> track.position.shape                          # doctest: +SKIP
     (151, 3)
     """
+    _check_rows(detections)
     if mode == "reference":
         from fmograph.reference import track_reference
 
@@ -49,3 +53,18 @@ def smooth(
 
         return smooth_online(detections, scene, forecast=forecast, **options)  # type: ignore[arg-type]
     raise ValueError(f"unknown mode {mode!r}; expected one of {', '.join(MODES)}")
+
+
+def _check_rows(detections: Detections) -> None:
+    """Every row needs a time, a pixel and a confidence (a file's reader checks them on reading;
+    arrays built in memory had a NaN time send the batch smoother a negative dt, and a NaN
+    confidence make it drop every track)."""
+    for name in ("t", "u", "v", "conf"):
+        column = np.asarray(getattr(detections, name), dtype=float)
+        bad = np.flatnonzero(~np.isfinite(column))
+        if bad.size:
+            row = int(bad[0])
+            raise InputError("detections", None, name, f"must be finite (row {row}: {float(column[row])!r})")
+    negative = np.flatnonzero(np.asarray(detections.conf, dtype=float) < 0)
+    if negative.size:
+        raise InputError("detections", None, "conf", f"must not be negative (row {int(negative[0])})")
