@@ -244,3 +244,14 @@ def test_bad_timestamps_csv_raises_input_error_with_its_line(tmp_path: Path) -> 
     with pytest.raises(InputError) as caught:
         read_recording(tmp_path)
     assert caught.value.line == 3 and caught.value.field == "t"
+
+
+def test_depth_files_mark_no_data_as_missing(tmp_path: Path) -> None:
+    """0 and the largest 16-bit count in a PNG, NaN, ±inf and ≤ 0 in a .npy are no data (a ZED's
+    float depth writes +inf where the scene is too far; 65535 mm would put the ball 65 m away)."""
+    png = tmp_path / "d.png"
+    cv2.imwrite(str(png), np.array([[0, 1500, 65535, 65534]], np.uint16))
+    np.testing.assert_allclose(read_depth_image(png), [[np.nan, 1.5, np.nan, 65.534]], rtol=1e-6)
+    npy = tmp_path / "d.npy"
+    np.save(npy, np.array([[np.nan, np.inf, -np.inf, 0.0, -1.0, 2.5]]))
+    np.testing.assert_allclose(read_depth_image(npy), [[np.nan] * 5 + [2.5]])

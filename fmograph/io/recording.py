@@ -5,7 +5,8 @@ Two layouts:
 (a) a folder (what :func:`fmograph.sim.render.render_recording` writes)::
 
         rgb.mp4  or  rgb/*.png|jpg        colour frames
-        depth/*.png  or  depth/*.npy      uint16 millimetres (0 = invalid)  or  float metres (NaN invalid)
+        depth/*.png  or  depth/*.npy      uint16 millimetres (0 and 65535 invalid)  or
+                                          float metres (NaN, ±inf and ≤ 0 invalid)
         timestamps.csv                    frame,t (optional; else t = frame / fps)
         scene.json                        optional (fmograph.io.scene)
 
@@ -131,8 +132,9 @@ def read_rgb_image(path: str | os.PathLike[str]) -> np.ndarray:
 def read_depth_image(path: str | os.PathLike[str], metres_per_unit: float = MILLIMETRE) -> np.ndarray:
     """A depth file as float32 metres, NaN invalid.
 
-    ``.png``: 16-bit single channel, ``metres_per_unit`` per count, 0 = invalid;
-    ``.npy``: a 2-D float array in metres, NaN (or ≤ 0) = invalid.
+    ``.png``: 16-bit single channel, ``metres_per_unit`` per count, 0 and 65535 (the largest
+    count, where sensors and exporters saturate or mark "no data") = invalid;
+    ``.npy``: a 2-D float array in metres, NaN, ±inf (a ZED's too near / too far) or ≤ 0 = invalid.
     """
     name = os.fspath(path)
     if name.lower().endswith(".npy"):
@@ -146,7 +148,7 @@ def read_depth_image(path: str | os.PathLike[str], metres_per_unit: float = MILL
             )
         depth = array.astype(np.float32)
         with np.errstate(invalid="ignore"):
-            depth[~(depth > 0)] = np.nan
+            depth[~(np.isfinite(depth) & (depth > 0))] = np.nan
         return depth
     image = cv2.imread(name, cv2.IMREAD_UNCHANGED)
     if image is None:
@@ -161,7 +163,7 @@ def read_depth_image(path: str | os.PathLike[str], metres_per_unit: float = MILL
             f"depth PNG must be 16-bit single-channel, got {image.dtype} with shape {image.shape}",
         )
     depth = image.astype(np.float32) * np.float32(metres_per_unit)
-    depth[image == 0] = np.nan
+    depth[(image == 0) | (image == np.iinfo(np.uint16).max)] = np.nan
     return depth
 
 
