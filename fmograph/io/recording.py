@@ -539,7 +539,6 @@ def _read_tum(folder: Path, tolerance: float) -> Recording:
     depth_source = None
     if depth_files:
         depth_source = ImageFrames(depth_files, "depth", 1.0 / TUM_DEPTH_SCALE, size=first)
-    if depth_source is not None:
         depth_source.read(0)  # a recording whose depth has another size fails on opening
     pairs = pair_by_time(rgb_times, depth_times, tolerance)
     paired_depth = set(pairs[:, 1].tolist())
