@@ -255,3 +255,23 @@ def test_depth_files_mark_no_data_as_missing(tmp_path: Path) -> None:
     npy = tmp_path / "d.npy"
     np.save(npy, np.array([[np.nan, np.inf, -np.inf, 0.0, -1.0, 2.5]]))
     np.testing.assert_allclose(read_depth_image(npy), [[np.nan] * 5 + [2.5]])
+
+
+def test_depth_at_a_lower_resolution_is_resized_to_the_colour_frames(tmp_path: Path) -> None:
+    """A camera that computes depth at half resolution: the same aspect ratio is resized (nearest,
+    reported); another aspect ratio, or one frame of a third size, is an error naming its file."""
+    (tmp_path / "rec" / "depth").mkdir(parents=True)
+    for index in range(2):
+        _write_rgb(tmp_path / "rec" / "rgb" / f"{index:06d}.png", index)
+        half = np.full((HEIGHT // 2, WIDTH // 2), 3000 + index, np.uint16)
+        half[0, 0] = 0  # no data stays no data
+        cv2.imwrite(str(tmp_path / "rec" / "depth" / f"{index:06d}.png"), half)
+    recording = read_recording(tmp_path / "rec")
+    depth = [frame.depth for frame in recording.frames()]
+    assert depth[1].shape == (HEIGHT, WIDTH) and np.all(depth[1][2:, 2:] == pytest.approx(3.001))
+    assert np.isnan(depth[0][:2, :2]).all() and not np.isnan(depth[0][2:, 2:]).any()
+    assert f"depth stored at {WIDTH // 2}x{HEIGHT // 2}, resized" in recording.sync.summary()
+    cv2.imwrite(str(tmp_path / "rec" / "depth" / "000001.png"), np.ones((8, 8), np.uint16))
+    stored = f"{WIDTH // 2}x{HEIGHT // 2}"
+    with pytest.raises(InputError, match=f"depth is 8x8 but the first depth frame is {stored}"):
+        list(read_recording(tmp_path / "rec").frames())

@@ -11,7 +11,9 @@ Two layouts:
         scene.json                        optional (fmograph.io.scene)
 
     Image files are numbered by the last run of digits in their names (``000012.png`` is
-    frame 12); the video's frames are 0, 1, 2, …  RGB and depth pair by frame number.
+    frame 12); the video's frames are 0, 1, 2, …  RGB and depth pair by frame number.  Depth
+    stored at another resolution with the colour frames' aspect ratio is resized to theirs
+    (nearest neighbour; ``SyncReport.depth_resized_from``).
 
 (b) TUM RGB-D: ``rgb.txt`` and ``depth.txt`` with ``timestamp filename`` lines (``#``
     comments), depth PNGs scaled 5000 per metre; RGB and depth pair by nearest timestamp
@@ -176,6 +178,10 @@ class ImageFrames:
     metres_per_unit: float = MILLIMETRE
     size: tuple[int, int] | None = None
     """(height, width) every frame must have (the colour frames'); None: not checked."""
+    stored_size: tuple[int, int] | None = None
+    """Depth only: (height, width) of the files when they are stored at another resolution than the
+    colour frames, with the same aspect ratio; each is resized to ``size`` by nearest neighbour (a
+    colour pixel reads the depth pixel it lies in)."""
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -187,9 +193,13 @@ class ImageFrames:
     def read(self, index: int) -> np.ndarray:
         path = self.paths[index]
         image = read_rgb_image(path) if self.kind == "rgb" else read_depth_image(path, self.metres_per_unit)
-        if self.size is not None and tuple(image.shape[:2]) != tuple(self.size):
+        expected = self.stored_size or self.size
+        if expected is not None and tuple(image.shape[:2]) != tuple(expected):
             # One odd frame in the middle of a recording, not only the first (checked on opening).
-            raise _size_error(path, self.kind, image.shape[:2], self.size)
+            reference = "the first depth frame is" if self.stored_size else None
+            raise _size_error(path, self.kind, image.shape[:2], expected, reference)
+        if self.stored_size is not None and self.size is not None:
+            image = cv2.resize(image, (self.size[1], self.size[0]), interpolation=cv2.INTER_NEAREST)
         return image
 
 
@@ -214,6 +224,8 @@ class SyncReport:
     timestamp_source: Literal["file", "fps", "none"] = "file"
     tolerance: float | None = None
     max_offset: float = 0.0
+    depth_resized_from: tuple[int, int] | None = None
+    """(height, width) of depth files stored at another resolution (resized to the colour frames')."""
 
     @property
     def complete(self) -> bool:
@@ -239,6 +251,9 @@ class SyncReport:
                 parts.append(f"{len(items)} {label} ({shown})")
         if self.timestamp_source != "file":
             parts.append("times from fps" if self.timestamp_source == "fps" else "no times")
+        if self.depth_resized_from is not None:
+            height, width = self.depth_resized_from
+            parts.append(f"depth stored at {width}x{height}, resized to the colour frames (nearest)")
         return "; ".join(parts)
 
 
@@ -406,6 +421,7 @@ def _read_folder(folder: Path) -> Recording:
         frames_without_timestamp=missing_times,
         timestamps_without_frame=extra_times,
         timestamp_source=source,
+        depth_resized_from=None if depth_source is None else depth_source.stored_size,
     )
     return Recording(
         path=str(folder),
@@ -435,14 +451,28 @@ def _folder_depth(
     files, frames, encoding = (png_files, png_frames, "png") if png_files else (npy_files, npy_frames, "npy")
     if not files:
         return None, np.zeros(0, dtype=np.int64), None
-    source = ImageFrames(tuple(str(p) for p in files), "depth", MILLIMETRE, size=tuple(rgb_size))
-    source.read(0)  # a recording whose depth has another size fails on opening
+    source = _depth_frames(tuple(str(p) for p in files), MILLIMETRE, tuple(rgb_size))
     return source, frames, encoding  # type: ignore[return-value]
 
 
-def _size_error(path: str, kind: str, shape: tuple[int, ...], expected: tuple[int, int]) -> InputError:
+def _depth_frames(paths: tuple[str, ...], metres_per_unit: float, rgb_size: tuple[int, int]) -> ImageFrames:
+    """The depth frames, checked against the colour frames' size on opening: the same size, or the
+    same aspect ratio at another resolution (a camera that computes depth at a lower one), which
+    is resized; any other size is an error naming the first file."""
+    first = read_depth_image(paths[0], metres_per_unit).shape[:2]
+    rgb_height, rgb_width = rgb_size
+    same_aspect = first[0] * rgb_width == first[1] * rgb_height
+    if tuple(first) != tuple(rgb_size) and not same_aspect:
+        raise _size_error(paths[0], "depth", first, rgb_size)
+    stored = None if tuple(first) == tuple(rgb_size) else (int(first[0]), int(first[1]))
+    return ImageFrames(paths, "depth", metres_per_unit, size=rgb_size, stored_size=stored)
+
+
+def _size_error(
+    path: str, kind: str, shape: tuple[int, ...], expected: tuple[int, int], reference: str | None = None
+) -> InputError:
     what = "depth is" if kind == "depth" else "this colour frame is"
-    first = "the colour frames are" if kind == "depth" else "the first is"
+    first = reference or ("the colour frames are" if kind == "depth" else "the first is")
     sizes = f"{shape[1]}x{shape[0]} but {first} {expected[1]}x{expected[0]}"
     return InputError(path, None, kind, f"{what} {sizes}")
 
@@ -538,8 +568,7 @@ def _read_tum(folder: Path, tolerance: float) -> Recording:
     rgb_source = ImageFrames(rgb_files, "rgb", size=first)
     depth_source = None
     if depth_files:
-        depth_source = ImageFrames(depth_files, "depth", 1.0 / TUM_DEPTH_SCALE, size=first)
-        depth_source.read(0)  # a recording whose depth has another size fails on opening
+        depth_source = _depth_frames(depth_files, 1.0 / TUM_DEPTH_SCALE, first)
     pairs = pair_by_time(rgb_times, depth_times, tolerance)
     paired_depth = set(pairs[:, 1].tolist())
     offsets = np.abs(rgb_times[pairs[:, 0]] - depth_times[pairs[:, 1]]) if pairs.size else np.zeros(0)
@@ -552,6 +581,7 @@ def _read_tum(folder: Path, tolerance: float) -> Recording:
         timestamp_source="file",
         tolerance=tolerance,
         max_offset=float(offsets.max()) if offsets.size else 0.0,
+        depth_resized_from=None if depth_source is None else depth_source.stored_size,
     )
     return Recording(
         path=str(folder),
