@@ -177,6 +177,17 @@ def track_recording(
             None,
             "no scene: pass --scene or create one with `fmograph scene RECORDING --out scene.json`",
         )
+    camera_size = (scene.camera.height, scene.camera.width)
+    if camera_size != recording.colour_size:
+        # Intrinsics calibrated at another resolution would place every ray wrong, silently.
+        height, width = recording.colour_size
+        raise InputError(
+            recording.path,
+            None,
+            "camera",
+            f"the scene's camera is {scene.camera.width}x{scene.camera.height} but the colour frames are "
+            f"{width}x{height}: its intrinsics belong to another resolution",
+        )
     found = make_detector(detector, weights)
     started = time.perf_counter()
     source = prefetched_frames(recording, decode_ahead) if decode_ahead > 0 else recording.frames()

@@ -94,3 +94,16 @@ def test_detections_in_frames_without_a_timestamp_are_dropped_and_counted(
     assert dropped > 0 and result.skipped["no_timestamp"] == dropped
     assert "frames without timestamp" in result.sync_summary
     assert len(result.track) > 0 and np.all(result.track.frame[result.track.status != "forecast"] <= 14)
+
+
+def test_a_scene_for_another_resolution_is_bad_input(recording_folder: Path) -> None:
+    """Intrinsics calibrated at another resolution placed every ray wrong without a word."""
+    from dataclasses import replace
+
+    scene = read_recording(recording_folder).scene
+    assert scene is not None
+    camera = scene.camera
+    other = replace(scene, camera=replace(camera, width=2 * camera.width, height=2 * camera.height))
+    expected = f"camera is {2 * camera.width}x{2 * camera.height} but the colour frames are {camera.width}x"
+    with pytest.raises(InputError, match=expected):
+        track_recording(recording_folder, scene=other)

@@ -300,6 +300,16 @@ class Recording:
         return len(self.rgb)
 
     @property
+    def colour_size(self) -> tuple[int, int]:
+        """(height, width) of the colour frames."""
+        if isinstance(self.rgb, VideoFrames):
+            return (self.rgb.height, self.rgb.width)
+        if isinstance(self.rgb, ImageFrames) and self.rgb.size is not None:
+            return (int(self.rgb.size[0]), int(self.rgb.size[1]))
+        height, width = self.rgb.read(0).shape[:2]
+        return (int(height), int(width))
+
+    @property
     def timestamps(self) -> np.ndarray:
         """The colour frames' times (the recording's clock)."""
         return self.rgb_times
