@@ -188,6 +188,27 @@ class Scene:
         return replace(self, planes=tuple(planes))
 
 
+TIME_UNIT_TOLERANCE = 100.0
+"""How far the median time per frame may lie from the camera's frame period (either way) before
+``t`` is taken for another unit than seconds."""
+
+
+def time_unit_problem(frame: np.ndarray, t: np.ndarray, fps: float) -> str | None:
+    """Why ``t`` cannot be seconds for a camera at ``fps``, or None.
+
+    Times in milliseconds or nanoseconds (a camera's raw timestamps) made every frame a gap of
+    seconds or years, and each detection started a track of its own.  The median time per frame
+    number, against the camera's period, tells the unit apart from any real frame rate."""
+    frames, first = np.unique(np.asarray(frame), return_index=True)
+    if frames.size < 2 or not fps > 0:
+        return None
+    period = float(np.median(np.diff(np.asarray(t, dtype=float)[first]) / np.diff(frames)))
+    nominal = 1.0 / fps
+    if nominal / TIME_UNIT_TOLERANCE <= period <= nominal * TIME_UNIT_TOLERANCE:
+        return None
+    return f"{period:.6g} s per frame (median) where {fps:g} frames/s give {nominal:.6g} s: t must be seconds"
+
+
 @dataclass(frozen=True)
 class Detections:
     """Ball detections, one row per candidate; several rows may share a frame.

@@ -139,6 +139,16 @@ def test_a_confidence_must_be_a_score(tmp_path: Path, name: str, cell: str, mess
     assert (error.line, error.field) == (3 if name == "det.csv" else 2, "conf") and message in error.message
 
 
+def test_times_in_milliseconds_are_named_not_smoothed(tmp_path: Path) -> None:
+    """t in ms at 60 frames/s made every frame a 16 s gap (a track per detection); without fps
+    nothing says which unit t is in, so the file is read."""
+    path = write(tmp_path, "frame,t,u,v\n0,0,1,1\n1,16.7,2,2\n3,50.0,3,3\n")
+    error = error_of(path, fps=60.0)
+    assert (error.line, error.field) == (None, "t") and "t must be seconds" in error.message
+    assert len(read_detections(path, fps=None)) == 3
+    assert len(read_detections(write(tmp_path, "frame,t,u,v\n0,0,1,1\n1,0.004,2,2\n"), fps=60.0)) == 2
+
+
 def test_empty_file_and_header_only(tmp_path: Path) -> None:
     assert "empty file" in error_of(write(tmp_path, "\n\n")).message
     assert len(read_detections(write(tmp_path, "frame,u,v\n"), fps=60.0)) == 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -275,3 +276,13 @@ def test_depth_at_a_lower_resolution_is_resized_to_the_colour_frames(tmp_path: P
     stored = f"{WIDTH // 2}x{HEIGHT // 2}"
     with pytest.raises(InputError, match=f"depth is 8x8 but the first depth frame is {stored}"):
         list(read_recording(tmp_path / "rec").frames())
+
+
+def test_timestamps_in_nanoseconds_are_named(tmp_path: Path) -> None:
+    for index in range(3):
+        _write_rgb(tmp_path / "rec" / "rgb" / f"{index:06d}.png", index)
+    (tmp_path / "rec" / "timestamps.csv").write_text("frame,t\n0,0\n1,16666667\n2,33333333\n")
+    (tmp_path / "rec" / "scene.json").write_text(json.dumps(scene_to_dict(make_scenario("1", 0).scene)))
+    with pytest.raises(InputError, match="t must be seconds") as caught:
+        read_recording(tmp_path / "rec")
+    assert caught.value.path.endswith("timestamps.csv") and caught.value.field == "t"

@@ -35,7 +35,7 @@ from fmograph.io.csvtable import (
     read_text,
     write_csv_table,
 )
-from fmograph.model import Detections, DetectionVerdicts
+from fmograph.model import Detections, DetectionVerdicts, time_unit_problem
 
 DETECTION_COLUMNS: tuple[str, ...] = ("frame", "t", "u", "v", "w", "h", "conf", "depth")
 OPTIONAL_COLUMNS: tuple[str, ...] = ("depth_sigma",)
@@ -159,6 +159,9 @@ def _from_fmograph_table(table: CsvTable, fps: float | None) -> Detections:
     t = _times(table, frame, fps)
     _check_order_and_duplicates(table, frame, np.column_stack([t, u, v, w, h, conf, depth]))
     _check_times(table, frame, t)
+    problem = time_unit_problem(frame, t, fps) if fps is not None else None
+    if problem is not None:
+        raise InputError(table.path, None, "t", problem)
     return Detections(frame=frame, t=t, u=u, v=v, w=w, h=h, conf=conf, depth=depth, depth_sigma=depth_sigma)
 
 

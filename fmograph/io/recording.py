@@ -41,7 +41,7 @@ import numpy as np
 from fmograph.errors import InputError
 from fmograph.io.csvtable import read_csv_table
 from fmograph.io.scene import read_scene
-from fmograph.model import Scene
+from fmograph.model import Scene, time_unit_problem
 
 DEFAULT_TOLERANCE = 0.020  # seconds between a TUM RGB and depth timestamp that still pair
 TUM_DEPTH_SCALE = 5000.0  # TUM depth PNG units per metre
@@ -402,6 +402,9 @@ def _read_folder(folder: Path) -> Recording:
     fps = scene.camera.fps if scene is not None else video_fps
     if stamps.is_file():
         stamp_frames, stamp_times = _read_timestamps(stamps)
+        problem = time_unit_problem(stamp_frames, stamp_times, fps) if np.isfinite(fps) else None
+        if problem is not None:
+            raise InputError(stamps, None, "t", problem)
         lookup = dict(zip(stamp_frames.tolist(), stamp_times.tolist(), strict=True))
         missing_times = tuple(int(i) for i, f in enumerate(rgb_frames) if int(f) not in lookup)
         extra_times = tuple(int(f) for f in np.setdiff1d(stamp_frames, rgb_frames))

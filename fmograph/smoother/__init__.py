@@ -10,7 +10,7 @@ from typing import Literal
 import numpy as np
 
 from fmograph.errors import InputError
-from fmograph.model import Detections, Scene, Track
+from fmograph.model import Detections, Scene, Track, time_unit_problem
 
 Mode = Literal["batch", "online", "reference"]
 MODES: tuple[str, ...] = ("batch", "online", "reference")
@@ -40,6 +40,7 @@ def smooth(
     (151, 3)
     """
     _check_rows(detections)
+    _check_time_unit(detections, scene.camera.fps)
     if mode == "reference":
         from fmograph.reference import track_reference
 
@@ -68,3 +69,10 @@ def _check_rows(detections: Detections) -> None:
     negative = np.flatnonzero(np.asarray(detections.conf, dtype=float) < 0)
     if negative.size:
         raise InputError("detections", None, "conf", f"must not be negative (row {int(negative[0])})")
+
+
+
+def _check_time_unit(detections: Detections, fps: float) -> None:
+    problem = time_unit_problem(detections.frame, detections.t, fps)
+    if problem is not None:
+        raise InputError("detections", None, "t", problem)
