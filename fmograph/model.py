@@ -206,7 +206,10 @@ def time_unit_problem(frame: np.ndarray, t: np.ndarray, fps: float) -> str | Non
     nominal = 1.0 / fps
     if nominal / TIME_UNIT_TOLERANCE <= period <= nominal * TIME_UNIT_TOLERANCE:
         return None
-    return f"{period:.6g} s per frame (median) where {fps:g} frames/s give {nominal:.6g} s: t must be seconds"
+    return (
+        f"{period:.6g} s per frame (median) where {fps:g} frames/s give {nominal:.6g} s: t must be seconds "
+        "and frame the camera's frame count"
+    )
 
 
 @dataclass(frozen=True)
