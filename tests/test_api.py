@@ -179,3 +179,10 @@ def test_rows_without_a_time_pixel_or_confidence_are_bad_input(
     spoilt[3] = value
     with pytest.raises(InputError, match=f"field '{column}': {message} \\(row 3"):
         fmograph.smooth(replace(detections, **{column: spoilt}), shot.scene, mode=mode)
+
+
+def test_times_in_milliseconds_are_bad_input(shot: SimulatedShot) -> None:
+    detections, _ = detections_from_truth(shot, seed=0)
+    in_ms = replace(detections, t=1000.0 * np.asarray(detections.t))
+    with pytest.raises(InputError, match=r"field 't': 16.6+7? s per frame .*t must be seconds"):
+        fmograph.smooth(in_ms, shot.scene, mode="reference")

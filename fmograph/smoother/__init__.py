@@ -39,8 +39,7 @@ def smooth(
     >>> track.position.shape                          # doctest: +SKIP
     (151, 3)
     """
-    _check_rows(detections)
-    _check_time_unit(detections, scene.camera.fps)
+    _check_rows(detections, scene.camera.fps)
     if mode == "reference":
         from fmograph.reference import track_reference
 
@@ -56,10 +55,10 @@ def smooth(
     raise ValueError(f"unknown mode {mode!r}; expected one of {', '.join(MODES)}")
 
 
-def _check_rows(detections: Detections) -> None:
-    """Every row needs a time, a pixel and a confidence (a file's reader checks them on reading;
-    arrays built in memory had a NaN time send the batch smoother a negative dt, and a NaN
-    confidence make it drop every track)."""
+def _check_rows(detections: Detections, fps: float) -> None:
+    """Every row needs a time (in seconds), a pixel and a confidence, as a file's reader checks on
+    reading: arrays built in memory had a NaN time send the batch smoother a negative dt, and a NaN
+    confidence make it drop every track."""
     for name in ("t", "u", "v", "conf"):
         column = np.asarray(getattr(detections, name), dtype=float)
         bad = np.flatnonzero(~np.isfinite(column))
@@ -69,10 +68,6 @@ def _check_rows(detections: Detections) -> None:
     negative = np.flatnonzero(np.asarray(detections.conf, dtype=float) < 0)
     if negative.size:
         raise InputError("detections", None, "conf", f"must not be negative (row {int(negative[0])})")
-
-
-
-def _check_time_unit(detections: Detections, fps: float) -> None:
     problem = time_unit_problem(detections.frame, detections.t, fps)
     if problem is not None:
         raise InputError("detections", None, "t", problem)
