@@ -1,4 +1,4 @@
-"""Factors for tracking a ballistic ball: motion, bounce, hit and camera measurements.
+"""Factors for tracking a ballistic ball: motion, bounce, rolling, hit and camera measurements.
 
 Vectorised numpy residuals and exact Jacobians (for the batch smoother) and thin GTSAM
 adapters (``factors.gtsam_adapters``; its names are also reachable here, imported on first
@@ -30,7 +30,9 @@ from factors.residuals import (
     hit_residual,
     lifted_motion_residual,
     motion_residual,
+    rolling_residual,
 )
+from factors.rolling import plane_basis, rolling_covariance, rolling_model
 
 _ADAPTERS = (
     "bounce_factor",
@@ -41,6 +43,7 @@ _ADAPTERS = (
     "motion_factor",
     "pixel_depth_factor",
     "pixel_factor",
+    "rolling_factor",
     "state_prior",
     "surface_prior",
 )
@@ -73,6 +76,10 @@ __all__ = [
     "predict_pixel_depth",
     "propagate_bounce",
     "propagate_bounce_with_jacobians",
+    "plane_basis",
     "reflect_matrix",
+    "rolling_covariance",
+    "rolling_model",
+    "rolling_residual",
     *_ADAPTERS,
 ]

@@ -18,7 +18,8 @@ import numpy as np
 from factors.bounce import ContactPlane, propagate_bounce, propagate_bounce_with_jacobians
 from factors.measurement import PinholeRig, pixel_depth_residual, pixel_residual
 from factors.motion import STATE_DIM, BallisticModel
-from factors.residuals import contact_gap_residual, hit_residual, lifted_motion_residual
+from factors.residuals import contact_gap_residual, hit_residual, lifted_motion_residual, rolling_residual
+from factors.rolling import rolling_covariance
 
 # Usual 95 %-efficiency tuning constants of the M-estimators (in units of σ).
 DEFAULT_ROBUST_K = {"huber": 1.345, "cauchy": 2.3849}
@@ -140,6 +141,22 @@ def bounce_factor(
     keys = [key_i, key_j, key_surface] if key_drag is None else [key_i, key_j, key_surface, key_drag]
     drag_models = None if key_drag is None else _DragModels(model)
     return _custom(noise, keys, partial(_bounce_error, model, float(dt), plane, drag_models), memoise)
+
+
+def rolling_factor(
+    key_i: int,
+    key_j: int,
+    model: BallisticModel,
+    dt: float,
+    plane: ContactPlane,
+    contact_sigma: float,
+    normal_speed_sigma: float,
+) -> gtsam.CustomFactor:
+    """Rolling along ``plane`` from state i to state j (:mod:`factors.rolling`): motion under
+    gravity's tangential part along the plane, state j held on it (σ in metres and m/s)."""
+    covariance = rolling_covariance(model, float(dt), float(contact_sigma), float(normal_speed_sigma))
+    noise = gtsam.noiseModel.Gaussian.Covariance(covariance)
+    return gtsam.CustomFactor(noise, [key_i, key_j], partial(_rolling_error, model, float(dt), plane))
 
 
 def contact_gap_factor(
@@ -313,6 +330,23 @@ def _contact_gap_error(
     residual, d_i = contact_gap_residual(model, values.atVector(this.keys()[0]), dt, plane)
     if jacobians is not None:
         jacobians[0] = d_i
+    return residual
+
+
+def _rolling_error(
+    model: BallisticModel,
+    dt: float,
+    plane: ContactPlane,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    jacobians: JacobianList,
+) -> np.ndarray:
+    keys = this.keys()
+    x_i, x_j = values.atVector(keys[0]), values.atVector(keys[1])
+    residual, d_i, d_j, _ = rolling_residual(model, x_i, x_j, dt, plane)
+    if jacobians is not None:
+        jacobians[0] = d_i
+        jacobians[1] = d_j
     return residual
 
 

@@ -12,6 +12,7 @@ from factors._batch import as_batch, per_row
 from factors.bounce import ContactPlane, contact_gap, propagate_bounce_with_jacobians
 from factors.magnus import magnus_increment
 from factors.motion import STATE_DIM, BallisticModel
+from factors.rolling import NORMAL_ROWS, plane_basis, rolling_model
 
 
 def motion_residual(
@@ -67,6 +68,37 @@ def contact_gap_residual(
     J_i (N, 1, 6): zero where the interval's path meets the plane.  Noise: a σ in metres."""
     gap, d_gap = contact_gap(model, x_i, dt, plane)
     return np.asarray(gap, dtype=np.float64)[..., None], np.asarray(d_gap, dtype=np.float64)[..., None, :]
+
+
+def rolling_residual(
+    model: BallisticModel, x_i: np.ndarray, x_j: np.ndarray, dt: float | np.ndarray, plane: ContactPlane
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rolling along ``plane`` (:mod:`factors.rolling`): the residual (N, 6) in the plane's frame
+    ``[t₁, t₂, n]`` with (J_i, J_j (N, 6, 6), J_drag (N, 6)).
+
+    Noise: :func:`factors.rolling.rolling_covariance`.  One (6,) state each gives unbatched outputs.
+    """
+    start, single = _pair(x_i, x_j)
+    end = np.asarray(x_j, dtype=np.float64).reshape(start.shape)
+    residual, d_start, d_end, d_drag = motion_residual(rolling_model(model, plane), start, end, dt)
+    basis = plane_basis(plane)
+    rotation = np.zeros((6, 6))
+    rotation[:3, :3] = basis
+    rotation[3:, 3:] = basis
+    residual = residual @ rotation.T
+    d_start = rotation @ d_start
+    d_end = rotation @ d_end
+    d_drag = d_drag @ rotation.T
+    normal = plane.normal
+    residual[:, 2] = end[:, :3] @ normal - plane.offset
+    residual[:, 5] = end[:, 3:] @ normal
+    for row in NORMAL_ROWS:
+        d_start[:, row] = 0.0
+        d_drag[:, row] = 0.0
+        d_end[:, row] = 0.0
+    d_end[:, 2, :3] = normal
+    d_end[:, 5, 3:] = normal
+    return _squeeze((residual, d_start, d_end, d_drag), single)
 
 
 def hit_residual(

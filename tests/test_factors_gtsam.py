@@ -20,6 +20,8 @@ from factors import (
     pixel_residual,
     predict_pixel_depth,
     propagate_bounce,
+    rolling_covariance,
+    rolling_residual,
 )
 from factors.gtsam_adapters import (
     bounce_factor,
@@ -29,6 +31,7 @@ from factors.gtsam_adapters import (
     motion_factor,
     pixel_depth_factor,
     pixel_factor,
+    rolling_factor,
     state_prior,
     surface_prior,
 )
@@ -186,6 +189,12 @@ def test_linearised_adapters_equal_the_numpy_jacobians() -> None:
     r, d_i, d_j = hit_residual(falling, after, DT)
     factor = hit_factor(state_key(0), state_key(1), DT, 0.02)
     assert_linearisation_matches(factor, values, r, np.hstack([d_i, d_j]))
+
+    r, d_i, d_j, _ = rolling_residual(MODEL, falling, after, DT, FLOOR)
+    factor = rolling_factor(state_key(0), state_key(1), MODEL, DT, FLOOR, 0.02, 0.1)
+    assert_linearisation_matches(factor, values, r, np.hstack([d_i, d_j]))
+    information = np.linalg.inv(rolling_covariance(MODEL, DT, 0.02, 0.1))
+    assert factor.error(values) == pytest.approx(0.5 * float(r @ information @ r), rel=1e-9)
 
     short = falling.copy()
     short[1] -= 0.5  # half a metre above the floor: falling, the interval's path does not reach it

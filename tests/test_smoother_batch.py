@@ -189,6 +189,22 @@ def test_a_far_wall_bounce_is_placed_where_the_pixels_meet_the_wall(rally_shot) 
 
 
 @pytest.mark.skipif(not fork_available(), reason="workers are forked on Linux only")
+def test_a_ball_rolling_without_depth_is_tracked_on_the_floor(rally_shot) -> None:
+    """The end of the rally, the ball settling and rolling on the floor, with every depth gone:
+    flight would hold the ball up along the rays (7.3 cm mean, 9 cm above the floor); rolled, it
+    stays on it."""
+    shot, detections, _ = rally_shot
+    settling = detections.subset(np.asarray(detections.frame) >= 240)
+    pixels_only = replace(settling, depth=np.full(len(settling.frame), np.nan))
+    track = smooth_batch(pixels_only, shot.scene)
+    rows = np.flatnonzero(track.status != "forecast")
+    truth = shot.flight.position[track.frame[rows]]
+    assert np.all(truth[:, 2] < shot.scene.ball.radius + 0.005)  # the truth rolls throughout
+    error = np.linalg.norm(track.position[rows] - truth, axis=1)
+    assert error.mean() < 0.03
+    assert np.max(track.position[rows, 2]) < shot.scene.ball.radius + 0.03
+
+
 def test_workers_give_the_same_track_bit_for_bit(rally_shot, monkeypatch) -> None:
     """The trial solves spread over processes change nothing: the same rows, states, covariances,
     bounces and verdicts as in one process, and the worker really ran some of them."""

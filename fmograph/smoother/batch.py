@@ -23,12 +23,22 @@ from fmograph.smoother.filter import (
 )
 from fmograph.smoother.forecast import forecast_states
 from fmograph.smoother.gating import NO_BACKGROUND_DEPTH, bleed_more_likely, candidate_innovations
-from fmograph.smoother.graph import BOUNCE, HIT, SegmentProblem, SegmentSolution, flight_pieces, solve_segment
+from fmograph.smoother.graph import (
+    BOUNCE,
+    FIXED_KINDS,
+    HIT,
+    SegmentProblem,
+    SegmentSolution,
+    flight_pieces,
+    solve_segment,
+    window_problem,
+)
 from fmograph.smoother.launch import LAUNCH_STATES, fitted_state, launch_velocity
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.parallel import Pending, parallel_map, worker_count, worker_pool
 from fmograph.smoother.plausibility import hovering
 from fmograph.smoother.reverse import propagated_back, reverse_filter
+from fmograph.smoother.rolling import with_rolling
 from fmograph.smoother.setup import (
     Measurements,
     ballistic_model,
@@ -521,7 +531,8 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
             break
         previous = (solution, association, depth_used)
         association, depth_used = new_association, new_depth
-    solution = _final_solve(_problem(ctx, segment, association, depth_used), solution)
+    settled = _problem(ctx, segment, association, depth_used)
+    solution = _final_solve(settled, with_rolling(settled, solution))
     _, _, index, distance2, reason = _reassociate(ctx, segment, solution, association, depth_used)
     # A candidate the last scoring would take but the track does not use: taking it made the
     # track worse (``_regressed``) or the re-association ran out of iterations.
@@ -553,7 +564,7 @@ def _final_solve(problem: SegmentProblem, solution: SegmentSolution) -> SegmentS
     if pieces.size and int(pieces.max()) + 1 > options.lift_max_pieces:
         lift_sigma = None  # the lifts are dense border columns: O(K·pieces) memory
     final = replace(problem, model=model, lift_sigma=lift_sigma, hit_timing=True)
-    kinds = np.where(solution.kinds == HIT, HIT, 0)
+    kinds = np.where(np.isin(solution.kinds, FIXED_KINDS), solution.kinds, 0)
     return solve_segment(final, solution.states, kinds, initial_planes=solution.planes)
 
 
@@ -661,7 +672,7 @@ def _repair_heads(
     stops = [*(first for first, _ in segment.junctions), len(segment.t) - 1]
     for start, stop in zip(starts, stops, strict=True):
         end = min(stop, start + HEAD_WINDOW_FRAMES)
-        local = _window(problem, start, end)
+        local = window_problem(problem, start, end)
         if local is None:
             continue
         kinds = np.zeros(end - start, dtype=int)
@@ -752,7 +763,7 @@ def _current_window(
     """The window a..b of the problem, its hits, and the job re-solving the track on it (the
     baseline a window re-solve from another start must beat); None if too few measurements fall
     in it."""
-    local = _window(problem, a, b)
+    local = window_problem(problem, a, b)
     if local is None:
         return None
     kinds = np.where(solution.kinds[a:b] == HIT, HIT, 0)
@@ -1306,7 +1317,7 @@ def _verify_ends(
             a, b = int(measured[-span]), len(segment.t) - 1
         trial = association.copy()
         trial[ends] = -1
-        local = _window(_problem(ctx, segment, trial, depth_used), a, b)
+        local = window_problem(_problem(ctx, segment, trial, depth_used), a, b)
         if local is None:
             continue
         # Start the window from the track as the remaining detections see it: the states beyond
@@ -1756,7 +1767,7 @@ def _prune_hits(problem: SegmentProblem, solution: SegmentSolution, ctx: _Contex
         # the track got wrong, the no-hit reading is only found from one side carried across.
         # A flight carried across starts further from its optimum than the hit's own states: it
         # gets the full iteration count.
-        converged = _window(problem, a, b)
+        converged = window_problem(problem, a, b)
         tried: list[np.ndarray] = []
         for forward, bounded in ((True, False), (False, False), (True, True), (False, True)):
             carried = _carried_across(
@@ -1832,29 +1843,7 @@ def _trial_window(problem: SegmentProblem, first: int, last: int) -> tuple[int, 
     measurements in it."""
     a = max(0, first - HIT_WINDOW_FRAMES)
     b = min(len(problem.t) - 1, last + HIT_WINDOW_FRAMES + 1)
-    return a, b, _window(problem, a, b, TRIAL_ITERATIONS)
-
-
-def _window(
-    problem: SegmentProblem, a: int, b: int, max_iterations: int | None = None
-) -> SegmentProblem | None:
-    keep = (problem.meas_state >= a) & (problem.meas_state <= b)
-    if np.sum(keep) < 4:
-        return None
-    options = problem.options
-    if max_iterations is not None:
-        options = replace(options, max_iterations=max_iterations)
-    return replace(
-        problem,
-        options=options,
-        t=problem.t[a : b + 1],
-        meas_state=problem.meas_state[keep] - a,
-        meas_uvd=problem.meas_uvd[keep],
-        meas_sigma=problem.meas_sigma[keep],
-        meas_has_depth=problem.meas_has_depth[keep],
-        first_state_prior=None,
-        min_range=None if problem.min_range is None else problem.min_range[a : b + 1],
-    )
+    return a, b, window_problem(problem, a, b, TRIAL_ITERATIONS)
 
 
 def _bounce_events(ctx: _Context, sol: SegmentSolution, t: np.ndarray, track_id: int) -> list[BounceEvent]:

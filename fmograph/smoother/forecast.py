@@ -1,4 +1,9 @@
-"""Forecasts: propagate a state and its covariance through the motion and bounce model."""
+"""Forecasts: propagate a state and its covariance through the motion and bounce model.
+
+A state resting on the floor (on it within the rolling σ, not moving off it) rolls on: the
+floor's reaction cancels gravity, so the forecast follows :mod:`factors.rolling`'s motion instead
+of dropping into the floor and bouncing every step.
+"""
 
 from __future__ import annotations
 
@@ -6,9 +11,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from factors.bounce import ContactPlane
 from factors.motion import BallisticModel
+from factors.rolling import rolling_model
 from fmograph.model import Scene, Track
 from fmograph.smoother.filter import NO_PLANE, Surfaces, predict
+from fmograph.smoother.graph import ROLL_ACCEL_PSD, ROLL_CONTACT_SIGMA, ROLL_NORMAL_SPEED_SIGMA, rolling_plane
 from fmograph.smoother.options import SmootherOptions
 
 
@@ -39,10 +47,54 @@ def forecast_states(
     covs = np.empty((steps, 6, 6))
     planes = np.full(steps, NO_PLANE)
     x, P = np.asarray(state, float), np.asarray(covariance, float)
+    floor = rolling_floor(model, surfaces, x)
     for i in range(steps):
-        x, P, planes[i] = predict(model, surfaces, x, P, step, options)
+        if floor == NO_PLANE:
+            x, P, planes[i] = predict(model, surfaces, x, P, step, options)
+        else:
+            x, F, Q = rolling_transition(model, surfaces, floor, x, step)
+            P = F @ P @ F.T + Q
+            P = 0.5 * (P + P.T)
         states[i], covs[i] = x, P
     return Forecast(t=t, state=states, covariance=covs, bounce_plane=planes)
+
+
+def rolling_floor(model: BallisticModel, surfaces: Surfaces, state: np.ndarray) -> int:
+    """The plane ``state`` rolls on (the floor, :func:`graph.rolling_plane`), or NO_PLANE."""
+    index = rolling_plane(surfaces, model.gravity)
+    return index if index != NO_PLANE and resting_on(surfaces.planes[index], state) else NO_PLANE
+
+
+def resting_on(plane: ContactPlane, state: np.ndarray) -> bool:
+    """Whether the ball of ``state`` rests on ``plane``: its centre within 3 σ of the contact
+    height and its normal speed within 3 σ of 0 (the rolling σ of :mod:`graph`), over the plane."""
+    x, y, z, vx, vy, vz = np.asarray(state, dtype=float).tolist()
+    nx, ny, nz = plane.normal.tolist()
+    gap = x * nx + y * ny + z * nz - plane.offset
+    normal_speed = vx * nx + vy * ny + vz * nz
+    if abs(gap) >= 3.0 * ROLL_CONTACT_SIGMA or abs(normal_speed) >= 3.0 * ROLL_NORMAL_SPEED_SIGMA:
+        return False
+    return plane.extent is None or bool(plane.over(np.array([x, y, z])))
+
+
+def rolling_transition(
+    model: BallisticModel, surfaces: Surfaces, floor: int, state: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One step of ``dt`` rolling on plane ``floor``: (next state, its Jacobian, process noise)."""
+    plane = surfaces.planes[floor]
+    normal = plane.normal
+    moved, F, _ = rolling_model(model, plane).propagate_with_jacobians(np.asarray(state, float)[None], dt)
+    along = np.eye(3) - np.outer(normal, normal)
+    keep = np.zeros((6, 6))
+    keep[:3, :3] = along
+    keep[3:, 3:] = along
+    x_new = moved[0].copy()
+    x_new[:3] -= float(plane.signed_distance(x_new[:3])) * normal
+    x_new[3:] -= float(x_new[3:] @ normal) * normal
+    Q = keep @ (model.Q(dt) * (ROLL_ACCEL_PSD / model.accel_psd)) @ keep
+    Q[:3, :3] += ROLL_CONTACT_SIGMA**2 * np.outer(normal, normal)
+    Q[3:, 3:] += ROLL_NORMAL_SPEED_SIGMA**2 * np.outer(normal, normal)
+    return x_new, keep @ F[0], Q
 
 
 def forecast_track(

@@ -2,7 +2,8 @@
 
 Variables: one state ``[p, v]`` per frame, one ``[restitution, friction]`` per plane that the
 track bounces on, and optionally the drag factor k.  Factors: pixel(+depth) measurements,
-ballistic motion, restitution bounces and velocity-free "hit" intervals, plus priors.
+ballistic motion, restitution bounces, rolling along the floor and velocity-free "hit"
+intervals, plus priors.
 
 Why not ``gtsam.LevenbergMarquardtOptimizer`` over ``CustomFactor``s: it costs O(N²) here and
 one Python callback per factor.  Instead every factor family is linearised at once by the
@@ -14,7 +15,7 @@ covariances come from ``gtsam.Marginals`` on the final linearisation.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -23,12 +24,21 @@ from factors.bounce import contact_time
 from factors.magnus import magnus_increment
 from factors.measurement import PinholeRig, pixel_depth_residual
 from factors.motion import BallisticModel
-from factors.residuals import bounce_residual, contact_gap_residual, hit_residual, motion_residual
+from factors.residuals import (
+    bounce_residual,
+    contact_gap_residual,
+    hit_residual,
+    motion_residual,
+    rolling_residual,
+)
+from factors.rolling import NORMAL_ROWS
 from fmograph.smoother import banded
 from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise
 from fmograph.smoother.options import SmootherOptions
 
-MOTION, BOUNCE, HIT = 0, 1, 2
+MOTION, BOUNCE, HIT, ROLL = 0, 1, 2, 3
+FIXED_KINDS = (HIT, ROLL)
+"""Interval kinds a solve keeps as given (bounces are re-scheduled from the states)."""
 _TRACE = False
 MAX_REJECTIONS = 8
 INITIAL_DAMPING = 1e-4
@@ -72,7 +82,7 @@ class SegmentProblem:
 @dataclass
 class SegmentSolution:
     states: np.ndarray  # (K, 6)
-    kinds: np.ndarray  # (K−1,) MOTION / BOUNCE / HIT
+    kinds: np.ndarray  # (K−1,) MOTION / BOUNCE / HIT / ROLL
     planes: np.ndarray  # (K−1,) plane index for BOUNCE intervals else −1
     surface: np.ndarray  # (P, 2) restitution, friction per plane
     drag: float
@@ -146,6 +156,13 @@ def _interval_whitening(
     if bounce.size:
         speed = np.linalg.norm(states[bounce, 3:], axis=1)
         velocity[bounce] += bounce_noise(speed, problem.options)  # type: ignore[arg-type]
+    rolls = kinds == ROLL
+    if np.any(rolls):
+        # A rolling ball's acceleration is drag and rolling resistance: no spin lift, no wobble.
+        scale = ROLL_ACCEL_PSD / problem.model.accel_psd
+        position[rolls] *= scale
+        coupling[rolls] *= scale
+        velocity[rolls] *= scale
     # Keep Q positive definite for tiny dt (timestamps that repeat).
     position += 1e-12
     velocity += 1e-12
@@ -274,6 +291,21 @@ def linearise(
         pair_A_surface[sel, :, 1] = J_mu
         pair_A_drag[sel] = J_k
         pair_b[sel] = res
+    rolls = np.flatnonzero(kinds == ROLL)
+    if rolls.size:
+        floor = problem.surfaces.planes[rolling_plane(problem.surfaces, model.gravity)]
+        res, J_i, J_j, J_k = rolling_residual(model, states[rolls], states[rolls + 1], dt[rolls], floor)
+        pair_A_i[rolls] = J_i
+        pair_A_j[rolls] = J_j
+        pair_A_drag[rolls] = J_k
+        pair_b[rolls] = res
+        # The contact rows have σ of their own (factors.rolling.rolling_covariance), not Q's.
+        contact_scale = np.array([ROLL_CONTACT_SIGMA, ROLL_NORMAL_SPEED_SIGMA])
+        contact_rows = (
+            J_i[:, NORMAL_ROWS] / contact_scale[:, None],
+            J_j[:, NORMAL_ROWS] / contact_scale[:, None],
+            res[:, NORMAL_ROWS] / contact_scale,
+        )
     hits = np.flatnonzero(kinds == HIT)
     if hits.size:
         res, J_i, J_j = hit_residual(states[hits], states[hits + 1], dt[hits])
@@ -292,8 +324,22 @@ def linearise(
     pair_A_drag = _whiten(whitening, pair_A_drag)
     pair_A_lift = _whiten(whitening, pair_A_lift)
     pair_b = -_whiten(whitening, pair_b)
+    if rolls.size:
+        rows = list(NORMAL_ROWS)
+        pair_A_i[rolls[:, None], rows] = contact_rows[0]
+        pair_A_j[rolls[:, None], rows] = contact_rows[1]
+        pair_b[rolls[:, None], rows] = -contact_rows[2]
+        for block in (pair_A_surface, pair_A_drag, pair_A_lift):
+            block[rolls[:, None], rows] = 0.0
     interval_chi2 = np.einsum("ni,ni->n", pair_b, pair_b)
     bound_keys, bound_A, bound_b = _volume_bounds(problem, states, box_weight)
+    if kinds.size and kinds[0] == ROLL:
+        # A segment that starts rolling: its first state is on the plane too (no factor before
+        # it would hold its normal velocity, which the rolling motion ignores).
+        start_A, start_b = _rolling_start_rows(problem, states[0])
+        bound_keys = np.concatenate([bound_keys, [0, 0]])
+        bound_A = np.concatenate([bound_A, start_A])
+        bound_b = np.concatenate([bound_b, start_b])
     cost = measurement_cost + float(np.sum(interval_chi2)) + float(np.sum(bound_b**2))
     # A bounce must touch its plane: its gap is a one-row residual on the interval's first state,
     # solved with the bounds and reported in the interval's χ² (how hits and starts are judged).
@@ -382,6 +428,40 @@ def _lift_prior_cost(problem: SegmentProblem, pieces: np.ndarray, lift: np.ndarr
 
 CONTACT_SIGMA = 0.02
 """σ (m) of a bounce interval's contact gap (``factors.bounce.contact_gap``)."""
+
+ROLL_CONTACT_SIGMA = 0.01
+"""σ (m) of a rolling state's distance from its plane (the scene's plane is known to ~1 cm)."""
+ROLL_NORMAL_SPEED_SIGMA = 0.1
+"""σ (m/s) of a rolling state's normal speed: a settling ball's last hops, a few mm high."""
+ROLL_ACCEL_PSD = 1.0
+"""White-acceleration density (m²/s³) along the plane while rolling: rolling resistance
+(≈ 0.1–0.5 m/s², constant, which this absorbs at a²·T/q of χ²) and drag errors."""
+ROLL_MAX_TILT_COS = 0.9
+"""A plane the ball can roll on faces up within ≈ 25° of the vertical."""
+
+
+def _rolling_start_rows(problem: SegmentProblem, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Whitened rows (A (2, 1, 6), b (2, 1)) holding a state on the rolling plane."""
+    plane = problem.surfaces.planes[rolling_plane(problem.surfaces, problem.model.gravity)]
+    A = np.zeros((2, 1, 6))
+    A[0, 0, :3] = plane.normal / ROLL_CONTACT_SIGMA
+    A[1, 0, 3:] = plane.normal / ROLL_NORMAL_SPEED_SIGMA
+    gap = float(plane.signed_distance(state[:3])) / ROLL_CONTACT_SIGMA
+    normal_speed = float(state[3:] @ plane.normal) / ROLL_NORMAL_SPEED_SIGMA
+    b = -np.array([[gap], [normal_speed]])
+    return A, b
+
+
+def rolling_plane(surfaces: Surfaces, gravity: np.ndarray) -> int:
+    """Index of the plane a ball rolls on (the floor: the edgeless plane gravity pushes into most
+    squarely, within ``ROLL_MAX_TILT_COS``), or NO_PLANE.  A table's top is not rolled on."""
+    g = float(np.linalg.norm(gravity))
+    if not surfaces.planes or g == 0.0:
+        return NO_PLANE
+    facing = surfaces.normals @ (-np.asarray(gravity, dtype=float) / g)
+    facing = np.where([extent is None for extent in surfaces.extents], facing, -np.inf)
+    best = int(np.argmax(facing))
+    return best if facing[best] >= ROLL_MAX_TILT_COS else NO_PLANE
 
 
 def _contact_gaps(
@@ -795,7 +875,7 @@ def schedule_bounces(
     trades the contact for a wrong depth.
     """
     dt = np.diff(t)
-    new_kinds = np.where(kinds == HIT, HIT, MOTION)
+    new_kinds = np.where(np.isin(kinds, FIXED_KINDS), kinds, MOTION)
     planes = np.full(dt.shape, NO_PLANE)
     if not surfaces.planes or dt.size == 0:
         return new_kinds, planes
@@ -806,7 +886,7 @@ def schedule_bounces(
         distance = x[:, :3] @ plane.normal - plane.offset
         approach = x[:, 3:] @ plane.normal
         reach = np.abs(approach) * dt + 0.5 * g * dt**2 + 1e-3
-        near = np.flatnonzero((distance < reach) & (new_kinds != HIT))
+        near = np.flatnonzero((distance < reach) & (new_kinds == MOTION))
         if near.size == 0:
             continue
         tau = contact_time(model, x[near], dt[near], plane)
@@ -820,8 +900,8 @@ def schedule_bounces(
         for interval in np.flatnonzero(previous_planes != NO_PLANE):
             plane_index = int(previous_planes[interval])
             window = slice(max(0, interval - 1), min(dt.size, interval + 2))
-            if np.any(planes[window] == plane_index) or kinds[interval] == HIT:
-                continue  # the contact moved to a neighbour, or a hit replaced it
+            if np.any(planes[window] == plane_index) or kinds[interval] in FIXED_KINDS:
+                continue  # the contact moved to a neighbour, or a hit (or a roll) replaced it
             plane = surfaces.planes[plane_index]
             distance = states[interval : interval + 2, :3] @ plane.normal - plane.offset
             speed = float(np.linalg.norm(states[interval, 3:]))
@@ -875,8 +955,9 @@ def solve_segment(
         # States solved under a schedule may sit where the rule would no longer place a contact
         # (the rule reads the path from each state; the solve froze it after a few iterations):
         # start from whichever schedule explains them better.
-        given_planes = np.where(base_kinds == HIT, NO_PLANE, initial_planes)
-        given_kinds = np.where(base_kinds == HIT, HIT, np.where(given_planes != NO_PLANE, BOUNCE, MOTION))
+        fixed = np.isin(base_kinds, FIXED_KINDS)
+        given_planes = np.where(fixed, NO_PLANE, initial_planes)
+        given_kinds = np.where(fixed, base_kinds, np.where(given_planes != NO_PLANE, BOUNCE, MOTION))
         given = linearise(problem, states, given_kinds, given_planes, surface, drag, lift)
         if given.cost < lin.cost:
             kinds_now, planes, lin = given_kinds, given_planes, given
@@ -990,6 +1071,30 @@ def solve_segment(
     if with_covariance:
         _attach_covariances(problem, solution, lin)
     return solution
+
+
+def window_problem(
+    problem: SegmentProblem, a: int, b: int, max_iterations: int | None = None
+) -> SegmentProblem | None:
+    """The part of ``problem`` over states a..b (its first state free), or None with fewer than
+    4 measurements there; ``max_iterations`` caps its LM iterations."""
+    keep = (problem.meas_state >= a) & (problem.meas_state <= b)
+    if np.sum(keep) < 4:
+        return None
+    options = problem.options
+    if max_iterations is not None:
+        options = replace(options, max_iterations=max_iterations)
+    return replace(
+        problem,
+        options=options,
+        t=problem.t[a : b + 1],
+        meas_state=problem.meas_state[keep] - a,
+        meas_uvd=problem.meas_uvd[keep],
+        meas_sigma=problem.meas_sigma[keep],
+        meas_has_depth=problem.meas_has_depth[keep],
+        first_state_prior=None,
+        min_range=None if problem.min_range is None else problem.min_range[a : b + 1],
+    )
 
 
 def _attach_covariances(problem: SegmentProblem, solution: SegmentSolution, lin: _Linearised) -> None:

@@ -17,9 +17,11 @@ import numpy as np
 
 from factors import _single
 from factors._batch import single_substep_count
+from factors.bounce import ContactPlane
 from factors.motion import BallisticModel
 from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_transition, first_contact
-from fmograph.smoother.forecast import Forecast
+from fmograph.smoother.forecast import Forecast, forecast_states, resting_on
+from fmograph.smoother.graph import rolling_plane
 from fmograph.smoother.options import SmootherOptions
 
 _IDENTITY3 = np.eye(3)
@@ -35,17 +37,25 @@ class FastForecaster:
     _constants: tuple[float, float, float, float] = field(init=False, repr=False)
     # Each plane as (normal (3), offset) in plain floats: the crossing test runs on every RK4 node.
     _planes: tuple[tuple[float, float, float, float], ...] = field(init=False, repr=False)
+    _floor: ContactPlane | None = field(init=False, repr=False)  # the plane a ball may roll on
 
     def __post_init__(self) -> None:
         gravity = self.model.gravity.tolist()
         object.__setattr__(self, "_constants", (*gravity, float(self.model.drag)))
         planes = tuple((*map(float, p.normal), float(p.offset)) for p in self.surfaces.planes)
         object.__setattr__(self, "_planes", planes)
+        floor = rolling_plane(self.surfaces, self.model.gravity)
+        object.__setattr__(self, "_floor", None if floor == NO_PLANE else self.surfaces.planes[floor])
 
     def __call__(
         self, state: np.ndarray, covariance: np.ndarray, t0: float, horizon: float, step: float
     ) -> Forecast:
         """As ``forecast_states(model, surfaces, state, covariance, t0, horizon, step, options)``."""
+        if self._floor is not None and resting_on(self._floor, state):
+            # A ball rolling on the floor (rare, and no RK4 crossings to follow): the plain path.
+            return forecast_states(
+                self.model, self.surfaces, state, covariance, t0, horizon, step, self.options
+            )
         steps = int(np.floor(horizon / step + 1e-9))
         states = np.empty((steps, 6))
         transitions = np.empty((steps, 6, 6))
