@@ -156,7 +156,8 @@ def rolling_factor(
     gravity's tangential part along the plane, state j held on it (σ in metres and m/s)."""
     covariance = rolling_covariance(model, float(dt), float(contact_sigma), float(normal_speed_sigma))
     noise = gtsam.noiseModel.Gaussian.Covariance(covariance)
-    return gtsam.CustomFactor(noise, [key_i, key_j], partial(_rolling_error, model, float(dt), plane))
+    residual_of = partial(rolling_residual, model, dt=float(dt), plane=plane)
+    return gtsam.CustomFactor(noise, [key_i, key_j], partial(_pair_error, residual_of))
 
 
 def contact_gap_factor(
@@ -170,7 +171,8 @@ def contact_gap_factor(
 def hit_factor(key_i: int, key_j: int, dt: float, sigma: float) -> gtsam.CustomFactor:
     """A racquet hit: position continuous, velocity free (isotropic position σ in metres)."""
     noise = gtsam.noiseModel.Isotropic.Sigma(3, float(sigma))
-    return gtsam.CustomFactor(noise, [key_i, key_j], partial(_hit_error, float(dt)))
+    residual_of = partial(hit_residual, dt=float(dt))
+    return gtsam.CustomFactor(noise, [key_i, key_j], partial(_pair_error, residual_of))
 
 
 def pixel_depth_factor(
@@ -333,28 +335,15 @@ def _contact_gap_error(
     return residual
 
 
-def _rolling_error(
-    model: BallisticModel,
-    dt: float,
-    plane: ContactPlane,
+def _pair_error(
+    residual_of: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, ...]],
     this: gtsam.CustomFactor,
     values: gtsam.Values,
     jacobians: JacobianList,
 ) -> np.ndarray:
+    """A factor on two states whose residual function gives (r, d r/d x_i, d r/d x_j, …)."""
     keys = this.keys()
-    x_i, x_j = values.atVector(keys[0]), values.atVector(keys[1])
-    residual, d_i, d_j, _ = rolling_residual(model, x_i, x_j, dt, plane)
-    if jacobians is not None:
-        jacobians[0] = d_i
-        jacobians[1] = d_j
-    return residual
-
-
-def _hit_error(
-    dt: float, this: gtsam.CustomFactor, values: gtsam.Values, jacobians: JacobianList
-) -> np.ndarray:
-    keys = this.keys()
-    residual, d_i, d_j = hit_residual(values.atVector(keys[0]), values.atVector(keys[1]), dt)
+    residual, d_i, d_j = residual_of(values.atVector(keys[0]), values.atVector(keys[1]))[:3]
     if jacobians is not None:
         jacobians[0] = d_i
         jacobians[1] = d_j
