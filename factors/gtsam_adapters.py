@@ -151,13 +151,16 @@ def rolling_factor(
     plane: ContactPlane,
     contact_sigma: float,
     normal_speed_sigma: float,
+    *,
+    memoise: bool = False,
 ) -> gtsam.CustomFactor:
     """Rolling along ``plane`` from state i to state j (:mod:`factors.rolling`): motion under
-    gravity's tangential part along the plane, state j held on it (σ in metres and m/s)."""
+    gravity's tangential part along the plane, state j held on it (σ in metres and m/s; the
+    white acceleration along the plane is ``model.accel_psd``'s)."""
     covariance = rolling_covariance(model, float(dt), float(contact_sigma), float(normal_speed_sigma))
     noise = gtsam.noiseModel.Gaussian.Covariance(covariance)
     residual_of = partial(rolling_residual, model, dt=float(dt), plane=plane)
-    return gtsam.CustomFactor(noise, [key_i, key_j], partial(_pair_error, residual_of))
+    return _custom(noise, [key_i, key_j], partial(_pair_error, residual_of), memoise)
 
 
 def contact_gap_factor(

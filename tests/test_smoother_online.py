@@ -113,7 +113,13 @@ def test_simulated_rally_is_tracked_through_bounces_and_hits(rally_shot) -> None
     track = smooth(detections, shot.scene, mode="online", lag=0.5)
     truth = shot_truth(shot)
     assert ade(track, truth) < 0.15
-    assert len(track.bounces) >= 10
+    # Every bounce it reports is a true contact (same plane, within 5 frames), and it reports most
+    # of them; once the ball rests on the floor it rolls (no bounce every few frames).
+    fps = shot.scene.camera.fps
+    contacts = [(event.t * fps, event.plane) for event in shot.flight.events if event.plane != "hit"]
+    assert len(track.bounces) >= 8
+    for bounce in track.bounces:
+        assert any(abs(bounce.t * fps - frame) <= 5 and bounce.plane == plane for frame, plane in contacts)
     assert track.verdicts is not None and track.verdicts.accepted.shape == (len(detections),)
     assert track.verdicts.accepted.sum() >= 0.8 * np.sum(np.isfinite(detections.u)) - 40
 

@@ -17,17 +17,26 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from math import sqrt
 
 import gtsam
 import numpy as np
 
 from factors.bounce import contact_time
-from factors.gtsam_adapters import bounce_factor, motion_factor, pixel_depth_factor, pixel_factor, state_prior
+from factors.gtsam_adapters import (
+    bounce_factor,
+    motion_factor,
+    pixel_depth_factor,
+    pixel_factor,
+    rolling_factor,
+    state_prior,
+)
 from factors.motion import BallisticModel
 from fmograph.model import BounceEvent
 from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise, first_contact, predict
+from fmograph.smoother.forecast import resting_on, rolling_transition
+from fmograph.smoother.graph import ROLL_ACCEL_PSD, ROLL_CONTACT_SIGMA, ROLL_NORMAL_SPEED_SIGMA, rolling_plane
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import PinholeRig
 
@@ -114,6 +123,10 @@ class OnlineContext:
     _planes: tuple[tuple[float, float, float, float], ...] = field(init=False, repr=False)
     gravity_magnitude: float = field(init=False, repr=False)
     _optical_axis: tuple[float, float, float, float, float, float] = field(init=False, repr=False)
+    floor: int = field(init=False, repr=False)
+    """The plane a ball may roll on (``graph.rolling_plane``), or NO_PLANE."""
+    rolling_model: BallisticModel = field(init=False, repr=False)
+    """``model`` with the white acceleration of a rolling ball (``graph.ROLL_ACCEL_PSD``)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "normals", self.surfaces.normals)
@@ -126,6 +139,12 @@ class OnlineContext:
         object.__setattr__(self, "gravity_magnitude", float(np.linalg.norm(self.model.gravity)))
         axis = self.rig.rotation[:, 2].tolist()  # p_cam_z = (p − t)·R[:, 2]
         object.__setattr__(self, "_optical_axis", (*axis, *self.rig.translation.tolist()))
+        object.__setattr__(self, "floor", rolling_plane(self.surfaces, self.model.gravity))
+        object.__setattr__(self, "rolling_model", replace(self.model, accel_psd=ROLL_ACCEL_PSD))
+
+    def rests(self, x: np.ndarray) -> bool:
+        """Whether state x rests on the floor (``forecast.resting_on``): its next interval rolls."""
+        return self.floor != NO_PLANE and resting_on(self.surfaces.planes[self.floor], x)
 
     def possible(self, x: np.ndarray, *, new: bool = False) -> bool:
         """Whether a state can be the ball: inside the room (give or take) and in front of the camera.
@@ -185,6 +204,14 @@ class _Interval:
     plane: int
     slot: int = -1  # its ISAM2 factor slot
     event: BounceEvent | None = None
+    rolling: bool = False  # a rolling factor on the context's floor (plane is then NO_PLANE)
+
+
+ROLL_ENTRY_SIGMA = 0.05
+"""m: a track starts rolling on the floor only where its height above it is known this well
+(after a bounce, a few cm; a depthless estimate that wanders near the floor, tens of cm)."""
+ROLL_CONFIRM_FRAMES = 4
+"""… and only once the states of this many frames before the newest rest on it too."""
 
 
 class WindowUpdateError(RuntimeError):
@@ -264,8 +291,16 @@ class TrackWindow:
         return self._newest
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray, int]:
-        """The filter's prediction from the newest estimate to time t (through at most one bounce)."""
+        """The filter's prediction from the newest estimate to time t (through at most one bounce;
+        rolling on, from a state resting on the floor)."""
         x, P = self.newest()
+        if self.context.rests(x):
+            context = self.context
+            x_new, F, Q = rolling_transition(
+                context.model, context.surfaces, context.floor, x, t - self.newest_t
+            )
+            P_new = F @ P @ F.T + Q
+            return x_new, 0.5 * (P_new + P_new.T), NO_PLANE
         return predict(
             self.context.model, self.context.surfaces, x, P, t - self.newest_t, self.context.options
         )
@@ -281,7 +316,8 @@ class TrackWindow:
         batch, self._deferred = self._deferred, _Batch()
         batch.values.insert(frame, np.asarray(initial, dtype=float))
         batch.timestamps[frame] = t
-        interval = _Interval(self.newest_frame, frame, t - self.newest_t, plane)
+        rolling = plane == NO_PLANE and self._starts_rolling(previous_state)
+        interval = _Interval(self.newest_frame, frame, t - self.newest_t, plane, rolling=rolling)
         self._add_interval(batch, interval, previous_state, t)
         self._add_observation(batch, frame, observation)
         # A state this update will marginalise (after a jump in time) is output now, while it can be.
@@ -293,6 +329,26 @@ class TrackWindow:
         self._set_event(interval, previous_state, initial)
         self._revise_bounces()
         self._forget_old_intervals()
+
+    def _starts_rolling(self, state: np.ndarray) -> bool:
+        """Whether the interval after the newest state rolls: the state rests on the floor and
+        the window knows its height (an uncertain, depthless estimate that passes near the floor
+        is not taken to have landed there: it would stay held on the floor), or already rolls."""
+        if not self.context.rests(state):
+            return False
+        newest = self._intervals.get(self.newest_frame)
+        if newest is not None and newest.rolling:
+            return True
+        normal = self.context.surfaces.planes[self.context.floor].normal
+        covariance = self.newest()[1]
+        if not float(normal @ covariance[:3, :3] @ normal) < ROLL_ENTRY_SIGMA**2:
+            return False
+        # The frames before rest too, as smoothed now: a filtered state at a bounce averages the
+        # ball's fall and rise, so it may seem to rest at the contact of a hop.
+        earlier = sorted(key for key in self._times if key < self.newest_frame)[-ROLL_CONFIRM_FRAMES:]
+        return len(earlier) == ROLL_CONFIRM_FRAMES and all(
+            self.context.rests(self._estimate(key)) for key in earlier
+        )
 
     def release(self, t: float, lag: float) -> list[StateEstimate]:
         """The states at least ``lag`` old, up to the newest accepted detection (later ones wait)."""
@@ -397,6 +453,22 @@ class TrackWindow:
         """The interval's motion factor, or its bounce factor (with the plane's surface variable)."""
         context = self.context
         self._intervals[interval.key] = interval
+        if interval.rolling:
+            batch.slots.append((interval, batch.graph.size()))
+            floor = context.surfaces.planes[context.floor]
+            batch.graph.add(
+                rolling_factor(
+                    interval.previous,
+                    interval.key,
+                    context.rolling_model,
+                    interval.dt,
+                    floor,
+                    ROLL_CONTACT_SIGMA,
+                    ROLL_NORMAL_SPEED_SIGMA,
+                    memoise=True,
+                )
+            )
+            return
         if interval.plane == NO_PLANE:
             batch.slots.append((interval, batch.graph.size()))
             batch.graph.add(
@@ -497,7 +569,7 @@ class TrackWindow:
         changes: dict[int, int] = {}  # interval key → its new plane
         for key in keys:
             interval = self._intervals[key]
-            if key in changes:
+            if key in changes or interval.rolling:
                 continue
             if interval.plane == NO_PLANE:
                 if not near[keys.index(key)]:
