@@ -211,7 +211,9 @@ ROLL_ENTRY_SIGMA = 0.05
 """m: a track starts rolling on the floor only where its height above it is known this well
 (after a bounce, a few cm; a depthless estimate that wanders near the floor, tens of cm)."""
 ROLL_CONFIRM_FRAMES = 4
-"""… and only once the states of this many frames before the newest rest on it too."""
+"""… and only once the states of this many frames before the newest rest on it too, and those
+frames and the newest all have an accepted detection, ``ROLL_ENTRY_DEPTHS`` of them with depth."""
+ROLL_ENTRY_DEPTHS = 3
 
 
 class WindowUpdateError(RuntimeError):
@@ -246,6 +248,8 @@ class TrackWindow:
         self._early: list[StateEstimate] = []  # output before a jump in time marginalised them
         self._deferred = _Batch()  # bounce revisions waiting for the next update
         self._times: dict[int, float] = {}
+        # Per recent frame: None without a detection, else whether its depth was used.
+        self._recent: deque[bool | None] = deque(maxlen=ROLL_CONFIRM_FRAMES + 1)
         self._intervals: dict[int, _Interval] = {}  # by the key of the later state
         self._surface_key: dict[int, int] = {}
         self._surface_used: dict[int, float] = {}
@@ -331,14 +335,19 @@ class TrackWindow:
         self._forget_old_intervals()
 
     def _starts_rolling(self, state: np.ndarray) -> bool:
-        """Whether the interval after the newest state rolls: the state rests on the floor and
-        the window knows its height (an uncertain, depthless estimate that passes near the floor
-        is not taken to have landed there: it would stay held on the floor), or already rolls."""
+        """Whether the interval after the newest state rolls: it already rolls, or the state rests
+        on the floor, the window knows its height, and the frames before confirm it (module
+        constants ``ROLL_*``; an estimate that merely passes near the floor would stay held on it)."""
         if not self.context.rests(state):
             return False
         newest = self._intervals.get(self.newest_frame)
         if newest is not None and newest.rolling:
             return True
+        # Detected, with depth: without it a ball flying along the rays explains the pixels as
+        # well (real depthless detections of a tennis court made tracks land there and roll).
+        recent = list(self._recent)
+        if len(recent) < self._recent.maxlen or None in recent or sum(recent) < ROLL_ENTRY_DEPTHS:
+            return False
         normal = self.context.surfaces.planes[self.context.floor].normal
         covariance = self.newest()[1]
         if not float(normal @ covariance[:3, :3] @ normal) < ROLL_ENTRY_SIGMA**2:
@@ -428,6 +437,7 @@ class TrackWindow:
 
     def _note_frame(self, frame: int, t: float, observation: Observation | None) -> None:
         self._pending.append(_Frame(frame, t, observation))
+        self._recent.append(None if observation is None else observation.depth_used)
         self._times[frame] = t
         self.newest_frame, self.newest_t = frame, t
         self._newest = None
