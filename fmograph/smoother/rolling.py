@@ -36,6 +36,7 @@ from fmograph.smoother.graph import (
     solve_segment,
     window_problem,
 )
+from fmograph.smoother.parallel import parallel_map
 
 MIN_ROLL_INTERVALS = 20
 """Shortest stretch tried (1/3 s at 60 fps): over fewer frames, without depth, a low flight's
@@ -90,10 +91,7 @@ def with_rolling(problem: SegmentProblem, solution: SegmentSolution) -> SegmentS
         if local is None:
             continue
         base_kinds = np.where(np.isin(kinds[a:end], FIXED_KINDS), kinds[a:end], MOTION)
-        base = solve_segment(
-            local, states[a : end + 1], base_kinds, initial_planes=planes[a:end], with_covariance=False
-        )
-        best, best_score, best_allowance = base, base.chi2, 0.0
+        jobs = [(local, states[a : end + 1], base_kinds, planes[a:end])]
         for start in starts:
             trial_kinds = base_kinds.copy()
             trial_kinds[start - a :] = ROLL
@@ -101,9 +99,11 @@ def with_rolling(problem: SegmentProblem, solution: SegmentSolution) -> SegmentS
             trial_planes[start - a :] = NO_PLANE
             trial_states = states[a : end + 1].copy()
             trial_states[start - a + 1 :] = _onto_plane(problem, floor, trial_states[start - a + 1 :])
-            trial = solve_segment(
-                local, trial_states, trial_kinds, initial_planes=trial_planes, with_covariance=False
-            )
+            jobs.append((local, trial_states, trial_kinds, trial_planes))
+        # Independent solves: on the worker pool's processes when there is one (the same numbers).
+        base, *trials = parallel_map(_solve_trial, jobs)
+        best, best_score, best_allowance = base, base.chi2, 0.0
+        for start, trial in zip(starts, trials, strict=True):
             allowance = _allowance(problem, start, end)
             if trial.chi2 - allowance < best_score:
                 best, best_score, best_allowance = trial, trial.chi2 - allowance, allowance
@@ -117,6 +117,12 @@ def with_rolling(problem: SegmentProblem, solution: SegmentSolution) -> SegmentS
     fixed_kinds = np.where(np.isin(kinds, FIXED_KINDS), kinds, MOTION)
     rolled = solve_segment(problem, states, fixed_kinds, initial_planes=planes)
     return rolled if rolled.chi2 - total_allowance < solution.chi2 else solution
+
+
+def _solve_trial(
+    problem: SegmentProblem, states: np.ndarray, kinds: np.ndarray, planes: np.ndarray
+) -> SegmentSolution:
+    return solve_segment(problem, states, kinds, initial_planes=planes, with_covariance=False)
 
 
 def _may_roll(problem: SegmentProblem, floor: ContactPlane, states: np.ndarray, start: int, end: int) -> bool:
