@@ -1,4 +1,4 @@
-"""Where a track's ball rolls on the floor: tried as a hypothesis against flight, kept when cheaper.
+"""Where a track's ball rolls on the floor: tried as a hypothesis against flight.
 
 A ball settling on the floor bounces lower and lower, faster than a bounce schedule can follow
 (a second contact with a plane within 2·v_min/g is not a bounce, ``graph._drop_quick_returns``),
@@ -9,13 +9,14 @@ white acceleration holding it up against gravity at ≈ g²/q of χ² a second �
 
 Each stretch that may be rolling — from the start of the segment or from a bounce, up to the next
 racquet hit or bounce on another plane (or the segment's end), at least ``MIN_ROLL_INTERVALS``
-long, with the track staying within ``SCREEN_HEIGHT`` of the floor — is solved twice on a local
-window: as the track has it and as rolling on the floor (``graph.ROLL``: the states held on the
-plane, :mod:`factors.rolling`), started from the track's positions carried along their rays
-onto the floor.  Rolling holds every state of the stretch on a plane and removes its bounces, so
-it has fewer free parameters than flight, which fits the noise better: rolling is kept while
-its χ² stays within an allowance (``CHI2_ALLOWANCE*``) of the flight's.  The segment is then
-solved once more with the accepted stretches.
+long, whose detected rays meet the floor inside the court, with the track staying within
+``SCREEN_HEIGHT`` of the floor or without depth to say where it is (``_may_roll``) — is solved on
+a local window as the track has it and, from each candidate start, as rolling on the floor
+(``graph.ROLL``: the states held on the plane, :mod:`factors.rolling`), started from the track's
+positions carried along their rays onto the floor.  Rolling holds every state of the stretch on
+a plane and removes its bounces, so it has fewer free parameters than flight, which fits the
+noise better: rolling is kept while its χ² stays within an allowance (``CHI2_ALLOWANCE*``) of
+the flight's.  The segment is then solved once more with the accepted stretches.
 """
 
 from __future__ import annotations
