@@ -137,10 +137,7 @@ def _may_roll(problem: SegmentProblem, floor: ContactPlane, states: np.ndarray, 
     if not low and float(np.mean(problem.meas_has_depth[inside])) >= DEPTHLESS_SHARE:
         return False
     measured = states[problem.meas_state[inside]]
-    ray = measured[:, :3] - problem.rig.translation
-    with np.errstate(divide="ignore", invalid="ignore"):
-        scale = (floor.offset - problem.rig.translation @ floor.normal) / (ray @ floor.normal)
-    if not np.all(np.isfinite(scale) & (scale > 0)):
+    if not np.all(_ray_scale(problem, floor, measured) > 0):
         return False
     feet = _onto_plane(problem, floor, measured)[:, :3]
     return all(
@@ -175,13 +172,20 @@ def _onto_plane(problem: SegmentProblem, plane: ContactPlane, states: np.ndarray
     centre = problem.rig.translation
     normal = plane.normal
     ray = states[:, :3] - centre
-    along = ray @ normal
-    with np.errstate(divide="ignore", invalid="ignore"):
-        scale = (plane.offset - centre @ normal) / along
-    scale = np.where(np.isfinite(scale) & (scale > 0), scale, 1.0)
+    scale = _ray_scale(problem, plane, states)
+    scale = np.where(scale > 0, scale, 1.0)
     out = states.copy()
     out[:, :3] = centre + scale[:, None] * ray
     out[:, :3] -= (plane.signed_distance(out[:, :3]))[:, None] * normal
     velocity = scale[:, None] * states[:, 3:]
     out[:, 3:] = velocity - (velocity @ normal)[:, None] * normal
     return out
+
+
+def _ray_scale(problem: SegmentProblem, plane: ContactPlane, states: np.ndarray) -> np.ndarray:
+    """(N,) s with camera centre + s·(p − centre) on ``plane`` for each state's position p; 0 where
+    the ray does not meet the plane in front of the camera."""
+    centre = problem.rig.translation
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = (plane.offset - centre @ plane.normal) / ((states[:, :3] - centre) @ plane.normal)
+    return np.where(np.isfinite(scale) & (scale > 0), scale, 0.0)
