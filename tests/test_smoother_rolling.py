@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -9,6 +11,7 @@ from factors.bounce import ContactPlane
 from factors.measurement import PinholeRig, predict_pixel_depth
 from factors.motion import BallisticModel
 from factors.rolling import rolling_model
+from fmograph.smoother import rolling
 from fmograph.smoother.filter import Surfaces
 from fmograph.smoother.graph import MOTION, ROLL, SegmentProblem, rolling_plane, solve_segment
 from fmograph.smoother.options import SmootherOptions
@@ -118,3 +121,33 @@ def test_with_rolling_keeps_a_low_flight_in_the_air() -> None:
     chosen = with_rolling(problem, flight)
     assert not np.any(chosen.kinds == ROLL)
     assert chosen is flight
+
+
+@pytest.mark.parametrize("best", [0, 3, 11, 20, 26])
+def test_the_search_over_starts_finds_the_best_of_a_smooth_profile_solving_fewer(
+    monkeypatch: pytest.MonkeyPatch, best: int
+) -> None:
+    """A χ² profile over 27 candidate starts with one minimum (a settling ball's bounces): the
+    bracketing search returns the minimum and the flight's solve, having solved under half."""
+    starts = list(range(100, 127))
+    solved: list[int] = []
+
+    def fake_solve(start: int, *_: object) -> SimpleNamespace:
+        solved.append(start)
+        return SimpleNamespace(chi2=1000.0 if start < 0 else 500.0 + (start - starts[best]) ** 2)
+
+    monkeypatch.setattr(rolling, "_solve_trial", fake_solve)
+    base, trials = rolling._search_starts(starts, lambda start: (start,), (-1,), lambda start: 0.0)
+    assert base.chi2 == 1000.0
+    found = min(trials, key=lambda pair: pair[1].chi2)[0]
+    assert found == starts[best]
+    assert len(trials) == len(set(solved)) - 1 < len(starts) / 2
+    assert [start for start, _ in trials] == sorted(start for start, _ in trials)
+
+
+def test_the_search_solves_every_start_when_there_are_few(monkeypatch: pytest.MonkeyPatch) -> None:
+    starts = list(range(rolling.PROBES))
+    monkeypatch.setattr(rolling, "_solve_trial", lambda start, *_: SimpleNamespace(chi2=float(start)))
+    base, trials = rolling._search_starts(starts, lambda start: (start,), (-1,), lambda start: 0.0)
+    assert base.chi2 == -1.0
+    assert [start for start, _ in trials] == starts

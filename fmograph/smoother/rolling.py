@@ -21,6 +21,9 @@ the flight's.  The segment is then solved once more with the accepted stretches.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
+
 import numpy as np
 
 from factors.bounce import ContactPlane
@@ -52,6 +55,10 @@ COURT_MARGIN = 0.1
 LEAD_INTERVALS = 10
 """Intervals before a stretch that its local window includes (the ball's arrival)."""
 TRIAL_ITERATIONS = 20
+PROBES = 5
+"""Rolling starts solved at a time while the best start of a stretch is searched for: its χ²
+over the candidate starts (bounces) is smooth enough for a bracketing search, which solves
+12 of a settling ball's 27 bounces instead of all of them."""
 CHI2_ALLOWANCE_PER_DEPTHLESS = 0.8
 CHI2_ALLOWANCE = 12.0
 """Rolling is kept when its χ² exceeds the flight's by less than ``CHI2_ALLOWANCE`` plus this
@@ -92,19 +99,11 @@ def with_rolling(problem: SegmentProblem, solution: SegmentSolution) -> SegmentS
         if local is None:
             continue
         base_kinds = np.where(np.isin(kinds[a:end], FIXED_KINDS), kinds[a:end], MOTION)
-        jobs = [(local, states[a : end + 1], base_kinds, planes[a:end])]
-        for start in starts:
-            trial_kinds = base_kinds.copy()
-            trial_kinds[start - a :] = ROLL
-            trial_planes = planes[a:end].copy()
-            trial_planes[start - a :] = NO_PLANE
-            trial_states = states[a : end + 1].copy()
-            trial_states[start - a + 1 :] = _onto_plane(problem, floor, trial_states[start - a + 1 :])
-            jobs.append((local, trial_states, trial_kinds, trial_planes))
-        # Independent solves: on the worker pool's processes when there is one (the same numbers).
-        base, *trials = parallel_map(_solve_trial, jobs)
+        base_job = (local, states[a : end + 1], base_kinds, planes[a:end])
+        trial_job = partial(_rolling_job, problem, floor, *base_job, a)
+        base, trials = _search_starts(starts, trial_job, base_job, partial(_allowance, problem, end=end))
         best, best_score, best_allowance = base, base.chi2, 0.0
-        for start, trial in zip(starts, trials, strict=True):
+        for start, trial in trials:
             allowance = _allowance(problem, start, end)
             if trial.chi2 - allowance < best_score:
                 best, best_score, best_allowance = trial, trial.chi2 - allowance, allowance
@@ -118,6 +117,64 @@ def with_rolling(problem: SegmentProblem, solution: SegmentSolution) -> SegmentS
     fixed_kinds = np.where(np.isin(kinds, FIXED_KINDS), kinds, MOTION)
     rolled = solve_segment(problem, states, fixed_kinds, initial_planes=planes)
     return rolled if rolled.chi2 - total_allowance < solution.chi2 else solution
+
+
+def _rolling_job(
+    problem: SegmentProblem,
+    floor: ContactPlane,
+    local: SegmentProblem,
+    states: np.ndarray,
+    kinds: np.ndarray,
+    planes: np.ndarray,
+    first: int,
+    start: int,
+) -> tuple[SegmentProblem, np.ndarray, np.ndarray, np.ndarray]:
+    """The trial solve's arguments for the window from interval ``first`` rolling from ``start``."""
+    rolling_kinds = kinds.copy()
+    rolling_kinds[start - first :] = ROLL
+    rolling_planes = planes.copy()
+    rolling_planes[start - first :] = NO_PLANE
+    rolled = states.copy()
+    rolled[start - first + 1 :] = _onto_plane(problem, floor, rolled[start - first + 1 :])
+    return local, rolled, rolling_kinds, rolling_planes
+
+
+def _search_starts(
+    starts: list[int],
+    job_of: Callable[[int], tuple],
+    base_job: tuple,
+    allowance_of: Callable[[int], float],
+) -> tuple[SegmentSolution, list[tuple[int, SegmentSolution]]]:
+    """The flight's solve and (start, rolling trial) for the starts the search solves: all of
+    them up to ``PROBES``; beyond, ``PROBES`` evenly spaced ones, then again inside the bracket
+    of the best one's neighbours, until it holds ``PROBES`` unsolved starts or fewer, which are
+    solved.  A round's solves run together (on the worker pool when there is one)."""
+    solved: dict[int, SegmentSolution] = {}
+    score: dict[int, float] = {}
+    base: list[SegmentSolution] = []
+
+    def solve(indices: list[int]) -> None:
+        jobs = [job_of(starts[i]) for i in indices] + ([] if base else [base_job])
+        trials = parallel_map(_solve_trial, jobs)
+        if not base:
+            base.append(trials.pop())
+        for i, trial in zip(indices, trials, strict=True):
+            solved[i] = trial
+            score[i] = trial.chi2 - allowance_of(starts[i])
+
+    lo, hi = 0, len(starts) - 1
+    while True:
+        unsolved = [i for i in range(lo, hi + 1) if i not in solved]
+        spaced = np.linspace(lo, hi, PROBES).round().astype(int).tolist()
+        probes = [i for i in dict.fromkeys(spaced) if i not in solved]
+        if len(unsolved) <= PROBES or not probes:
+            solve(unsolved)
+            break
+        solve(probes)
+        inside = sorted(i for i in solved if lo <= i <= hi)
+        at = inside.index(min(inside, key=score.__getitem__))
+        lo, hi = inside[max(at - 1, 0)], inside[min(at + 1, len(inside) - 1)]
+    return base[0], [(starts[i], solved[i]) for i in sorted(solved)]
 
 
 def _solve_trial(
