@@ -2,6 +2,7 @@
 
     python bench/bench_online.py [--seeds 3] [--scenarios 1,2,3,4,5,rally] [--minutes 30]
                                  [--latency-seconds 60] [--workers 2] [--skip accuracy,memory,latency]
+                                 [--depth-dropout uniform|sensor]
 
 * Latency: one process on one core (BLAS threads pinned to 1), 60 fps, lag 0.5 s: the time of each
   ``OnlineSmoother.update`` (gating, window update, lagged release) plus ``Estimate.forecast(0.2)``
@@ -11,7 +12,9 @@
   simulated minute; growth from minute 1 to the end, and the largest window (keys in the
   smoother) and factor-slot count seen.
 * Accuracy: per scenario and seed, 3D ADE (cm) of the batch smoother, of the online lagged output
-  (0.5 s) and of the zero-latency filtered output, each on its own rows against the truth.
+  (0.5 s) and of the zero-latency filtered output, each on its own rows against the truth, and
+  the rows each output has; ``--depth-dropout sensor`` loses depth as a stereo camera does for a
+  small fast ball (``fmograph.sim.noise``: none beyond ≈10 m or under blur).
 
 Then the target checks: median ≤ 0.5 ms, p99 ≤ 2 ms, flat memory, lagged ADE ≤ 1.3 × batch ADE.
 """
@@ -37,7 +40,7 @@ import numpy as np  # noqa: E402
 
 from fmograph.metrics import ade  # noqa: E402
 from fmograph.model import Detections, Truth  # noqa: E402
-from fmograph.sim.noise import detections_from_truth  # noqa: E402
+from fmograph.sim.noise import NoiseParams, detections_from_truth  # noqa: E402
 from fmograph.sim.scenarios import SimulatedShot, make_scenario  # noqa: E402
 from fmograph.smoother.batch import smooth_batch  # noqa: E402
 from fmograph.smoother.online import OnlineSmoother, smooth_online  # noqa: E402
@@ -157,15 +160,18 @@ def memory(minutes: float, trace: bool) -> dict[str, object]:
     }
 
 
-def accuracy_one(job: tuple[str, int]) -> tuple[str, int, float, float, float]:
-    scenario, seed = job
+def accuracy_one(job: tuple[str, int, str]) -> tuple[str, int, float, float, float, int, int, int]:
+    scenario, seed, depth_dropout = job
     shot = make_scenario(scenario, seed)
-    detections, _ = detections_from_truth(shot, seed=seed)
+    detections, _ = detections_from_truth(shot, NoiseParams(depth_dropout=depth_dropout), seed=seed)
     truth = shot_truth(shot)
     batch = smooth_batch(detections, shot.scene)
     lagged = smooth_online(detections, shot.scene, lag=LAG, online_output="lagged")
     filtered = smooth_online(detections, shot.scene, lag=LAG, online_output="filtered")
-    return scenario, seed, 100 * ade(batch, truth), 100 * ade(lagged, truth), 100 * ade(filtered, truth)
+    return (
+        scenario, seed, 100 * ade(batch, truth), 100 * ade(lagged, truth), 100 * ade(filtered, truth),
+        len(batch), len(lagged), len(filtered),
+    )  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -182,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--skip", default="", help="comma-separated: latency, memory, accuracy")
     parser.add_argument("--tracemalloc", action="store_true", help="also trace Python memory (slow)")
+    parser.add_argument("--depth-dropout", default="uniform", choices=("uniform", "sensor"))
     args = parser.parse_args(argv)
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
     checks: list[tuple[str, bool]] = []
@@ -226,23 +233,30 @@ def main(argv: list[str] | None = None) -> int:
         checks.append((f"window ≤ {window_bound} keys", report["largest_window"] <= window_bound))
 
     if "accuracy" not in skip:
-        jobs = [(s.strip(), seed) for s in args.scenarios.split(",") for seed in range(args.seeds)]
+        scenarios = [s.strip() for s in args.scenarios.split(",")]
+        jobs = [(s, seed, args.depth_dropout) for s in scenarios for seed in range(args.seeds)]
         with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
             rows = list(pool.map(accuracy_one, jobs))
-        print(f"\nAccuracy: 3D ADE (cm), lag {LAG} s")
+        print(f"\nAccuracy: 3D ADE (cm), lag {LAG} s, depth dropout {args.depth_dropout}; rows of each")
         print(
             f"{'scenario':>9s} {'seed':>5s} {'batch':>8s} {'lagged':>8s} {'filtered':>9s} {'lag/batch':>10s}"
+            f" {'rows b/l/f':>14s}"
         )
-        for scenario, seed, batch, lagged, filtered in rows:
+        for scenario, seed, batch, lagged, filtered, *counts in rows:
             print(
                 f"{scenario:>9s} {seed:5d} {batch:8.2f} {lagged:8.2f} {filtered:9.2f} {lagged / batch:10.2f}"
+                f" {'/'.join(map(str, counts)):>14s}"
             )
-        values = np.array([row[2:] for row in rows])
+        values = np.array([row[2:5] for row in rows])
+        totals = np.sum([row[5:] for row in rows], axis=0)
         medians = np.median(values, axis=0)
         means = values.mean(axis=0)
         ratio = medians[1] / medians[0]
         print(f"{'median':>15s} {medians[0]:8.2f} {medians[1]:8.2f} {medians[2]:9.2f} {ratio:10.2f}")
-        print(f"{'mean':>15s} {means[0]:8.2f} {means[1]:8.2f} {means[2]:9.2f} {means[1] / means[0]:10.2f}")
+        print(
+            f"{'mean':>15s} {means[0]:8.2f} {means[1]:8.2f} {means[2]:9.2f} {means[1] / means[0]:10.2f}"
+            f" {'/'.join(map(str, totals)):>14s}"
+        )
         checks.append(
             (f"median lagged ADE ≤ {TARGET_ADE_RATIO} × batch", medians[1] <= TARGET_ADE_RATIO * medians[0])
         )

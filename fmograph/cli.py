@@ -207,6 +207,8 @@ def _run_smooth_stream(args: argparse.Namespace, scene: object, options: dict[st
     fates = ", ".join(f"{reason} {count}" for reason, count in sorted(summary.candidates.items()))
     rows = f"{summary.rows} rows, {summary.forecast_rows} forecast, {summary.bounces} bounces"
     lost = f", {summary.lost_states} states lost" if summary.lost_states else ""
+    if summary.implausible_states:
+        lost += f", {summary.implausible_states} states not output (at the camera or outside the room)"
     print(f"fmograph smooth: {rows}, {summary.tracks} tracks over {summary.frames} frames{lost}; "
           f"detections: {fates or 'none'} → {args.out}", file=sys.stderr)  # fmt: skip
     return EXIT_OK

@@ -157,6 +157,19 @@ def test_a_pixel_only_track_takes_its_range_from_a_plane_contact(scenario: str, 
     assert ade(track, shot_truth(shot)) < 0.15
 
 
+@pytest.mark.parametrize(("scenario", "seed", "limit"), [("3", 0, 0.08), ("4", 1, 0.12), ("5", 2, 0.35)])
+def test_a_pixel_only_track_is_ranged_by_its_destreaked_boxes(scenario: str, seed: int, limit: float) -> None:
+    """No depth at all: the range its boxes imply, with their motion streaks taken out
+    (:mod:`fmograph.smoother.box_size`), puts the track in range.  The boxes' smaller side as it
+    is overstates the ball (a streak across both image axes) and pulled these tracks towards the
+    camera: 15, 349 and 530 cm ADE."""
+    from fmograph.metrics import ade
+
+    shot, detections, _ = simulated_case(scenario, seed, NoiseParams(depth_missing=1.0))
+    track = smooth_batch(detections, shot.scene)
+    assert ade(track, shot_truth(shot)) < limit
+
+
 def test_racquet_hits_are_found(rally_shot) -> None:
     shot, detections, _ = rally_shot
     track = smooth_batch(detections, shot.scene)

@@ -481,3 +481,26 @@ def test_a_shadow_hypothesis_replaces_a_track_that_keeps_dropping_good_depths(mo
     monkeypatch.setattr(online, "SHADOW_AFTER_DROPS", 10**9)
     without = lagged_ade()
     assert with_shadow < 0.5 * without, (with_shadow, without)
+
+
+@pytest.mark.parametrize(("scenario", "seed"), [("1", 5), ("5", 2)])
+def test_a_depthless_window_that_slides_into_the_camera_is_not_output_there(scenario: str, seed: int) -> None:
+    """Depth as a stereo camera gives it for a small fast ball (none beyond ≈10 m): these shots
+    start far away without depth, and the windows' ranges slid into the lens, where a shrunk
+    pixel track costs the motion model nothing (the lagged ADE was 4.67 and 3.72 m, 35 and 25
+    rows within 1 m of the camera).  Such states are not the ball: the track ends, they are
+    counted and not output, and the rest of the shot is tracked."""
+    from fmograph.sim.noise import NoiseParams
+
+    shot, detections, _ = simulated_case(scenario, seed, NoiseParams(depth_dropout="sensor"))
+    smoother = OnlineSmoother(shot.scene, 0.5)
+    rows = []
+    for frame, t, index in replay_frames(detections, shot.scene.camera.fps):
+        rows += smoother.update(frame, t, detections.subset(index)).lagged_states
+    rows += smoother.finish()
+    assert smoother.implausible_states > 0
+    positions = np.array([row.state[:3] for row in rows])
+    assert np.min(np.linalg.norm(positions - shot.scene.translation, axis=1)) > 1.0
+    track = smooth_online(detections, shot.scene, lag=0.5)
+    assert len(track) == len(rows)
+    assert ade(track, shot_truth(shot)) < 0.3

@@ -64,15 +64,18 @@ def test_the_online_smoothers_pixel_background_is_background_depth() -> None:
 def test_a_sensors_no_data_depth_leaves_the_track_of_the_pixels(mode: str) -> None:
     """Every depth at the sensor's "no data" value: the track is the one of the same detections
     without depth (before, the online smoother seeded behind the front wall and found no track),
-    and every accepted detection says its depth was dropped."""
+    and every accepted detection says its depth was dropped.  The online smoother without depth
+    outputs only the states its boxes allow (its windows' ranges slide into the camera:
+    ``TrackWindow._plausible``), the batch smoother nearly every frame."""
     shot, detections, _ = simulated_case("1", 0)
     no_data = replace(detections, depth=np.full(len(detections), SENSOR_NO_DATA))
     pixels = replace(detections, depth=np.full(len(detections), np.nan))
     with_no_data = smooth(no_data, shot.scene, mode=mode)
     without = smooth(pixels, shot.scene, mode=mode)
-    assert len(with_no_data) == len(without) > 0.8 * shot.in_view.sum()
+    coverage = 0.8 if mode == "batch" else 0.1
+    assert len(with_no_data) == len(without) > coverage * shot.in_view.sum()
     np.testing.assert_allclose(with_no_data.position, without.position, atol=1e-9)
     verdicts = with_no_data.verdicts
-    assert verdicts is not None and verdicts.accepted.sum() > 0.8 * shot.in_view.sum()
+    assert verdicts is not None and verdicts.accepted.sum() > coverage * shot.in_view.sum()
     assert not verdicts.depth_accepted.any()
     assert set(verdicts.reason[verdicts.accepted]) == {"depth_only"}

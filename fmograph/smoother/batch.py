@@ -11,6 +11,7 @@ from factors.bounce import ContactPlane, contact_time
 from factors.measurement import pixel_depth_residual
 from fmograph.camera import centre_depth_from_surface, unproject
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Scene, Track
+from fmograph.smoother.box_size import destreaked_diameter, pixel_velocity, streak_exposure
 from fmograph.smoother.contacts import CONTACT_HALF_WINDOW, ContactHypothesis, contact_hypotheses
 from fmograph.smoother.continuation import attach_unranged_heads
 from fmograph.smoother.filter import (
@@ -40,11 +41,14 @@ from fmograph.smoother.plausibility import hovering
 from fmograph.smoother.reverse import propagated_back, reverse_filter
 from fmograph.smoother.rolling import with_rolling
 from fmograph.smoother.setup import (
+    MIN_DEPTHS_FOR_RANGE,
+    MIN_RANGE_FRACTION,
     Measurements,
     ballistic_model,
     contact_planes,
     pinhole_rig,
     prepare_measurements,
+    size_range,
 )
 
 HIT_WINDOW_FRAMES = 30
@@ -418,10 +422,16 @@ class _SegmentResult:
     candidate_reason: np.ndarray
 
 
-MIN_DEPTHS_FOR_RANGE = 5
-MIN_RANGE_FRACTION = 0.4
-"""The ball is at least this fraction of the range its box size implies (boxes grow with blur and
-halo, shrink only under occlusion)."""
+def _size_range(
+    ctx: _Context, box_wh: np.ndarray, uv: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(depth, σ) per detection of a track that its boxes imply, their streaks taken out with
+    the exposure the track's own boxes show (:mod:`fmograph.smoother.box_size`)."""
+    velocity = pixel_velocity(t, uv)
+    exposure = streak_exposure(box_wh, velocity, 1.0 / ctx.scene.camera.fps)
+    diameter = destreaked_diameter(box_wh, velocity, exposure)
+    focal = 0.5 * (ctx.scene.camera.fx + ctx.scene.camera.fy)
+    return size_range(diameter, focal, ctx.scene.ball.radius, ctx.options)
 
 
 def _problem(
@@ -438,17 +448,12 @@ def _problem(
     depth = np.where(used, meas.depth[m], 0.0)
     depth_sigma = np.where(used, meas.depth_sigma[m], 1.0)
     has_depth = used.copy()
-    size_sigma = ctx.options.size_range_sigma_relative
-    if size_sigma is not None and meas.box_min is not None and np.sum(used) < MIN_DEPTHS_FOR_RANGE:
-        # A track with (almost) no usable depth: the box's smaller side still measures the range
-        # (Z ≈ f·2r/side).  Detector boxes include blur and halo, so this is weak (σ ≈ 50 %),
-        # but it removes the along-ray ambiguity that pixels and a loose motion model leave.
-        box = meas.box_min[m]
-        by_size = ~used & np.isfinite(box) & (box > 0)
-        focal = 0.5 * (ctx.scene.camera.fx + ctx.scene.camera.fy)
-        z = focal * 2.0 * ctx.scene.ball.radius / np.where(by_size, box, 1.0)
-        depth = np.where(by_size, z - ctx.scene.ball.radius, depth)
-        depth_sigma = np.where(by_size, size_sigma * z + ctx.options.depth_sigma_base, depth_sigma)
+    if meas.box_wh is not None and np.sum(used) < MIN_DEPTHS_FOR_RANGE:
+        # A track with (almost) no usable depth: its boxes' size still measures the range.
+        size_depth, size_depth_sigma = _size_range(ctx, meas.box_wh[m], meas.uv[m], segment.t[state_index])
+        by_size = ~used & np.isfinite(size_depth)
+        depth = np.where(by_size, size_depth, depth)
+        depth_sigma = np.where(by_size, size_depth_sigma, depth_sigma)
         has_depth |= by_size
     uvd = np.column_stack([meas.uv[m], depth])
     sigma = np.column_stack([meas.pixel_sigma[m], meas.pixel_sigma[m], depth_sigma])

@@ -259,6 +259,7 @@ def _observation(meas: Measurements, index: int, use_depth: bool, mahalanobis: f
         mahalanobis=mahalanobis,
         depth_dropped=has_depth and not use_depth,
         conf=float(meas.conf[index]),
+        box_wh=(nan, nan) if meas.box_wh is None else tuple(meas.box_wh[index].tolist()),
     )
 
 
@@ -446,6 +447,11 @@ class OnlineSmoother:
     def tracks_started(self) -> int:
         return self._track_count
 
+    @property
+    def implausible_states(self) -> int:
+        """States never output because they could not be the ball (``TrackWindow._plausible``)."""
+        return self.context.implausible[0]
+
     def update(self, frame: int, t: float, candidates: Detections) -> Estimate:
         """Process one frame's candidates (possibly none); frames and times must increase."""
         frame, t = int(frame), float(t)
@@ -578,7 +584,7 @@ class OnlineSmoother:
         self._recent_confidence.append(observation.conf if observation is not None else None)
         window.add_frame(frame, t, plane, initial, observation)
         newest = window.newest()[0]
-        if not self.context.possible(newest):
+        if not self.context.possible(newest, min_depth=self.context.box_min_depth(observation)):
             self._lost_track = True  # outside the room or at the camera: not the ball any more
         if observation is not None:
             u, v = meas.uv[observation.candidate]
@@ -642,12 +648,12 @@ class OnlineSmoother:
 
     def _end_track(self) -> list[StateEstimate]:
         window, self._window = self._window, None
-        self._lost_track = False
+        lost, self._lost_track = self._lost_track, False
         self._forget_shadow()
         if window is None:
             return []
         try:
-            return window.flush()
+            return window.flush(iterate=not lost)
         except WindowUpdateError:
             self._window = window
             self._fail_window()
@@ -927,6 +933,7 @@ class StreamSummary:
     tracks: int = 0
     bounces: int = 0
     lost_states: int = 0
+    implausible_states: int = 0
     candidates: dict[str, int] = field(default_factory=dict)
     # Frames decided without a track: their candidates count as outside_track unless a track
     # confirmed later takes one of them (then it is accepted).
@@ -1009,4 +1016,5 @@ def stream_online(
     emit(remaining if online_output == "lagged" else [], ended=True)
     summary.tracks = smoother.tracks_started
     summary.lost_states = smoother.lost_states
+    summary.implausible_states = smoother.implausible_states
     return summary

@@ -38,7 +38,7 @@ from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise, first_con
 from fmograph.smoother.forecast import resting_on, rolling_transition
 from fmograph.smoother.graph import ROLL_ACCEL_PSD, ROLL_CONTACT_SIGMA, ROLL_NORMAL_SPEED_SIGMA, rolling_plane
 from fmograph.smoother.options import SmootherOptions
-from fmograph.smoother.setup import PinholeRig
+from fmograph.smoother.setup import PinholeRig, box_min_depth
 
 # Intervals whose bounce decision is re-tested after each update (the newest ones: later data
 # barely moves older states, and a revision must stay well inside the window).
@@ -65,6 +65,7 @@ class Observation:
     mahalanobis: float  # distance from the prediction it was gated against (NaN for a seed)
     depth_dropped: bool = False  # it had a depth that failed the depth gate
     conf: float = 1.0  # the detector's confidence in it
+    box_wh: tuple[float, float] = (float("nan"), float("nan"))  # its box's width and height (px)
 
     @property
     def depth_used(self) -> bool:
@@ -116,6 +117,8 @@ class OnlineContext:
     surfaces: Surfaces
     options: SmootherOptions
     window: float  # seconds of states the smoother keeps
+    implausible: list[int] = field(default_factory=lambda: [0], repr=False)
+    """States not output because they cannot be the ball (``TrackWindow._plausible``): one count."""
     normals: np.ndarray = field(init=False, repr=False)
     offsets: np.ndarray = field(init=False, repr=False)
     # The same planes, gravity and camera axis as plain floats: the tests below run every frame
@@ -146,8 +149,9 @@ class OnlineContext:
         """Whether state x rests on the floor (``forecast.resting_on``): its next interval rolls."""
         return self.floor != NO_PLANE and resting_on(self.surfaces.planes[self.floor], x)
 
-    def possible(self, x: np.ndarray, *, new: bool = False) -> bool:
-        """Whether a state can be the ball: inside the room (give or take) and in front of the camera.
+    def possible(self, x: np.ndarray, *, new: bool = False, min_depth: float = 0.0) -> bool:
+        """Whether a state can be the ball: inside the room (give or take) and in front of the
+        camera, by ``MIN_CAMERA_DEPTH`` or ``min_depth`` (its box's ``setup.box_min_depth``).
 
         A track may follow the ball past a table's edge and below its level; a ``new`` hypothesis
         there is far likelier a depth bled to the floor or wall behind (the camera looks down on
@@ -158,8 +162,20 @@ class OnlineContext:
             outside = nx * px + ny * py + nz * pz - offset < -ROOM_TOLERANCE
             if outside and (new or self.over_surface(index, x)):
                 return False
+        return self.camera_depth(x) > max(MIN_CAMERA_DEPTH, min_depth)
+
+    def camera_depth(self, x: np.ndarray) -> float:
+        """The state's depth along the camera's optical axis (m)."""
+        px, py, pz = x[:3].tolist()
         ax, ay, az, tx, ty, tz = self._optical_axis
-        return ((px - tx) * ax + (py - ty) * ay) + (pz - tz) * az > MIN_CAMERA_DEPTH
+        return ((px - tx) * ax + (py - ty) * ay) + (pz - tz) * az
+
+    def box_min_depth(self, observation: Observation | None) -> float:
+        """The least camera depth the observation's box allows (0 without one)."""
+        if observation is None:
+            return 0.0
+        focal = 0.5 * (self.rig.fx + self.rig.fy)
+        return box_min_depth(min(observation.box_wh), focal, self.rig.radius)
 
     def over_surface(self, plane: int, x: np.ndarray) -> bool:
         """Whether the state lies over (or under) the plane's surface: inside its extent, if it has one."""
@@ -192,6 +208,7 @@ class _Frame:
     frame: int
     t: float
     observation: Observation | None
+    min_depth: float = 0.0  # the least camera depth its (or the last) detection's box allows
 
 
 @dataclass
@@ -250,6 +267,8 @@ class TrackWindow:
         self._times: dict[int, float] = {}
         # Per recent frame: None without a detection, else whether its depth was used.
         self._recent: deque[bool | None] = deque(maxlen=ROLL_CONFIRM_FRAMES + 1)
+        self._box_depth = (0.0, 0.0)  # (t, box_min_depth) of the newest detection
+        self._detected_plausible = True  # whether the last detected state output could be the ball
         self._intervals: dict[int, _Interval] = {}  # by the key of the later state
         self._surface_key: dict[int, int] = {}
         self._surface_used: dict[int, float] = {}
@@ -367,21 +386,29 @@ class TrackWindow:
             and self._pending[0].t <= t - lag + 1e-9
             and self._pending[0].frame <= self.last_hit_frame
         ):
-            out.append(self._output(self._pending.popleft()))
+            record = self._pending.popleft()
+            if self._plausible(record):
+                out.append(self._output(record))
         return out
 
-    def flush(self) -> list[StateEstimate]:
-        """The track is over: iterate, then output every state up to the last accepted detection.
+    def flush(self, iterate: bool = True) -> list[StateEstimate]:
+        """The track is over: iterate (unless the track was lost as impossible: iterations then
+        pull a window without depth further into the camera), then output every state up to the
+        last accepted detection.
 
         The states after it are dropped, as the batch smoother drops them.
         """
-        if self._pending:
+        if self._pending and iterate:
             batch, self._deferred = self._deferred, _Batch()
             self._update(batch)
             for _ in range(EXTRA_ITERATIONS - 1):
                 self._update(_Batch())
         out, self._early = self._early, []
-        out += [self._output(record) for record in self._pending if record.frame <= self.last_hit_frame]
+        out += [
+            self._output(record)
+            for record in self._pending
+            if record.frame <= self.last_hit_frame and self._plausible(record)
+        ]
         self._pending.clear()
         return out
 
@@ -410,6 +437,23 @@ class TrackWindow:
             if interval.event is not None and key >= first
         )
 
+    def _plausible(self, record: _Frame) -> bool:
+        """Whether a state may be output: not nearer the camera than its detection's box allows
+        (``OnlineContext.box_min_depth``; a frame without a detection is bounded by the last
+        one, and is not output when that one was not: a filled state is the graph's path between
+        detections).  A window without depth whose range slid into the camera, where any pixel
+        track costs the motion model nothing, is not output there; counted in
+        ``context.implausible``."""
+        depth = self.context.camera_depth(self._estimate(record.frame))
+        plausible = record.min_depth <= 0.0 or depth > record.min_depth
+        if record.observation is not None:
+            self._detected_plausible = plausible
+        elif not self._detected_plausible:
+            plausible = False
+        if not plausible:
+            self.context.implausible[0] += 1
+        return plausible
+
     @property
     def unreleased(self) -> int:
         """States not output yet (lost if the window fails)."""
@@ -436,7 +480,13 @@ class TrackWindow:
     # ------------------------------------------------------------------------------------------
 
     def _note_frame(self, frame: int, t: float, observation: Observation | None) -> None:
-        self._pending.append(_Frame(frame, t, observation))
+        if observation is not None:
+            self._box_depth = (t, self.context.box_min_depth(observation))
+        # A frame without a detection is bounded by the last detection's box, less the way the
+        # fastest ball could have come nearer since.
+        box_t, box_depth = self._box_depth
+        min_depth = max(0.0, box_depth - self.context.options.max_speed * (t - box_t))
+        self._pending.append(_Frame(frame, t, observation, min_depth))
         self._recent.append(None if observation is None else observation.depth_used)
         self._times[frame] = t
         self.newest_frame, self.newest_t = frame, t

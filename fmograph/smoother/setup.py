@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
+from math import isfinite
 
 import numpy as np
 
@@ -66,6 +67,9 @@ class Measurements:
     """z-depth of the court surface behind each detection (NaN: none), for depth-bleed tests."""
     box_min: np.ndarray | None = None
     """The box's smaller side (px, NaN unknown): ≈ the ball's diameter even when blurred."""
+    box_wh: np.ndarray | None = None
+    """(N, 2) the box's width and height (px, NaN unknown): the ball's disc swept over the
+    exposure (:mod:`fmograph.smoother.box_size`)."""
     depth_discarded: np.ndarray | None = None
     """Rows whose reported depth lies behind the court surface (``beyond_surface``): NaN in
     ``depth``, counted as a dropped depth (the pixel is kept); None: no such row."""
@@ -128,6 +132,47 @@ def beyond_surface(depth: np.ndarray, background: np.ndarray, options: SmootherO
     return np.asarray(depth > background + BEYOND_SURFACE_SIGMAS * sigma)  # False where either is NaN
 
 
+MIN_DEPTHS_FOR_RANGE = 5
+"""A track (the batch) or window (online) with fewer used depths than this measures the range
+of its detections without depth by their box size (``size_range``)."""
+
+
+MIN_RANGE_FRACTION = 0.4
+"""The ball is at least this fraction of the range its box size implies (boxes grow with blur and
+halo, shrink only under occlusion)."""
+
+
+BOX_SIDE_SLACK_PX = 1.0
+"""px added to a box's smaller side before it bounds the range: a box of a far ball is a few
+pixels, and its noise and rounding (±1 px) can make it smaller than the ball."""
+
+
+def box_min_depth(box_min: float, focal: float, radius: float) -> float:
+    """The least camera depth (m) of a ball whose box's smaller side is ``box_min`` px (0 for an
+    unknown box): ``MIN_RANGE_FRACTION`` of the range the box implies, the side taken
+    ``BOX_SIDE_SLACK_PX`` larger."""
+    if not (isfinite(box_min) and box_min > 0):
+        return 0.0
+    return MIN_RANGE_FRACTION * focal * 2.0 * radius / (box_min + BOX_SIDE_SLACK_PX)
+
+
+def size_range(
+    diameter_px: np.ndarray | float, focal: float, radius: float, options: SmootherOptions
+) -> tuple[np.ndarray, np.ndarray]:
+    """The depth of the ball's near surface that its apparent diameter implies (Z ≈ f·2r/d,
+    depth Z − r) and its σ (``size_range_sigma_relative`` of Z, plus ``depth_sigma_base``):
+    NaN where the diameter is unknown or not positive, or the option is None.  Weak (boxes are
+    noisy, halo and occlusion change them), but it removes the along-ray ambiguity that pixels
+    and a loose motion model leave a track without depth."""
+    diameter = np.asarray(diameter_px, dtype=float)
+    relative = options.size_range_sigma_relative
+    usable = np.isfinite(diameter) & (diameter > 0) & (relative is not None)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(usable, focal * 2.0 * radius / np.where(usable, diameter, 1.0), np.nan)
+    sigma = (relative or 0.0) * z + options.depth_sigma_base
+    return z - radius, sigma
+
+
 def prepare_measurements(detections: Detections, scene: Scene, options: SmootherOptions) -> Measurements:
     """Undistorted pixels, σs, the court surface behind each detection, and the depths the
     smoothers may use (those behind that surface dropped: ``without_depths_beyond``)."""
@@ -138,6 +183,7 @@ def prepare_measurements(detections: Detections, scene: Scene, options: Smoother
     depth = np.where(detections.has_depth, detections.depth, np.nan)
     depth_sigma = measurement_depth_sigma(detections, depth, options)
     background = background_depth(scene, u, v) if scene.planes else np.full(len(detections), np.nan)
+    box_wh = np.column_stack([np.asarray(detections.w, float), np.asarray(detections.h, float)])
     meas = Measurements(
         row=np.arange(len(detections)),
         frame=np.asarray(detections.frame),
@@ -148,7 +194,8 @@ def prepare_measurements(detections: Detections, scene: Scene, options: Smoother
         depth_sigma=depth_sigma,
         conf=np.asarray(detections.conf, dtype=float),
         background=background,
-        box_min=np.fmin(np.asarray(detections.w, float), np.asarray(detections.h, float)),
+        box_min=np.fmin(box_wh[:, 0], box_wh[:, 1]),
+        box_wh=box_wh,
     )
     return without_depths_beyond(meas, background, options) if scene.planes else meas
 
