@@ -412,6 +412,7 @@ class OnlineSmoother:
         self._track_count = 0
         self._last: tuple[int, float] | None = None
         self._lost_track = False
+        self._lost_to_box = False  # the track ended nearer the camera than its box allows
         self._shadow: _Shadow | None = None
         self._clear_drop_run = 0  # clear depths the track dropped in a row
         self._hover = HoverWatch(float(np.linalg.norm(scene.gravity)), scene.planes, scene.ball.radius)
@@ -584,8 +585,12 @@ class OnlineSmoother:
         self._recent_confidence.append(observation.conf if observation is not None else None)
         window.add_frame(frame, t, plane, initial, observation)
         newest = window.newest()[0]
-        if not self.context.possible(newest, min_depth=self.context.box_min_depth(observation)):
+        if not self.context.possible(newest):
             self._lost_track = True  # outside the room or at the camera: not the ball any more
+        elif not self.context.possible(newest, min_depth=self.context.box_min_depth(observation)):
+            # Nearer the camera than its box allows: a window without depth sliding into the lens,
+            # which the closing iterations would pull further in.
+            self._lost_track = self._lost_to_box = True
         if observation is not None:
             u, v = meas.uv[observation.candidate]
             self._hovering = self._hover.note(t, newest, float(u), float(v))
@@ -596,7 +601,7 @@ class OnlineSmoother:
         if self._window is not None:
             self.lost_states += self._window.unreleased
         self._window = None
-        self._lost_track = False
+        self._lost_track = self._lost_to_box = False
         self._forget_shadow()
 
     def _forget_shadow(self) -> None:
@@ -611,7 +616,7 @@ class OnlineSmoother:
         self.hovering_states += window.unreleased
         self._still_spots.add(*self._hover.last_pixel, t)
         self._window = None
-        self._lost_track = False
+        self._lost_track = self._lost_to_box = False
         self._hovering = False
         self._hover.reset()
         self._forget_shadow()
@@ -648,12 +653,12 @@ class OnlineSmoother:
 
     def _end_track(self) -> list[StateEstimate]:
         window, self._window = self._window, None
-        lost, self._lost_track = self._lost_track, False
+        into_camera, self._lost_track, self._lost_to_box = self._lost_to_box, False, False
         self._forget_shadow()
         if window is None:
             return []
         try:
-            return window.flush(iterate=not lost)
+            return window.flush(iterate=not into_camera)
         except WindowUpdateError:
             self._window = window
             self._fail_window()

@@ -392,9 +392,9 @@ class TrackWindow:
         return out
 
     def flush(self, iterate: bool = True) -> list[StateEstimate]:
-        """The track is over: iterate (unless the track was lost as impossible: iterations then
-        pull a window without depth further into the camera), then output every state up to the
-        last accepted detection.
+        """The track is over: iterate (unless it ended nearer the camera than its box allows:
+        iterations then pull a window without depth further into the lens), then output every
+        state up to the last accepted detection.
 
         The states after it are dropped, as the batch smoother drops them.
         """
