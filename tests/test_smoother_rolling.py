@@ -134,20 +134,24 @@ def test_the_search_over_starts_finds_the_best_of_a_smooth_profile_solving_fewer
 
     def fake_solve(start: int, *_: object) -> SimpleNamespace:
         solved.append(start)
-        return SimpleNamespace(chi2=1000.0 if start < 0 else 500.0 + (start - starts[best]) ** 2)
+        return SimpleNamespace(start=start, chi2=1000.0 if start < 0 else 500.0 + (start - starts[best]) ** 2)
 
     monkeypatch.setattr(rolling, "_solve_trial", fake_solve)
     base, trials = rolling._search_starts(starts, lambda start: (start,), (-1,), lambda start: 0.0)
     assert base.chi2 == 1000.0
-    found = min(trials, key=lambda pair: pair[1].chi2)[0]
+    found = min(trials, key=lambda pair: pair[0].chi2)[0].start
     assert found == starts[best]
     assert len(trials) == len(set(solved)) - 1 < len(starts) / 2
-    assert [start for start, _ in trials] == sorted(start for start, _ in trials)
+    assert [trial.start for trial, _ in trials] == sorted(trial.start for trial, _ in trials)
+    assert all(allowance == 0.0 for _, allowance in trials)
 
 
 def test_the_search_solves_every_start_when_there_are_few(monkeypatch: pytest.MonkeyPatch) -> None:
     starts = list(range(rolling.PROBES))
-    monkeypatch.setattr(rolling, "_solve_trial", lambda start, *_: SimpleNamespace(chi2=float(start)))
-    base, trials = rolling._search_starts(starts, lambda start: (start,), (-1,), lambda start: 0.0)
+    monkeypatch.setattr(
+        rolling, "_solve_trial", lambda start, *_: SimpleNamespace(start=start, chi2=float(start))
+    )
+    base, trials = rolling._search_starts(starts, lambda start: (start,), (-1,), lambda start: 0.5 * start)
     assert base.chi2 == -1.0
-    assert [start for start, _ in trials] == starts
+    assert [trial.start for trial, _ in trials] == starts
+    assert [allowance for _, allowance in trials] == [0.5 * start for start in starts]

@@ -259,7 +259,7 @@ def _observation(meas: Measurements, index: int, use_depth: bool, mahalanobis: f
         mahalanobis=mahalanobis,
         depth_dropped=has_depth and not use_depth,
         conf=float(meas.conf[index]),
-        box_wh=(nan, nan) if meas.box_wh is None else tuple(meas.box_wh[index].tolist()),
+        box_min=nan if meas.box_wh is None else float(min(meas.box_wh[index])),
     )
 
 

@@ -65,7 +65,7 @@ class Observation:
     mahalanobis: float  # distance from the prediction it was gated against (NaN for a seed)
     depth_dropped: bool = False  # it had a depth that failed the depth gate
     conf: float = 1.0  # the detector's confidence in it
-    box_wh: tuple[float, float] = (float("nan"), float("nan"))  # its box's width and height (px)
+    box_min: float = float("nan")  # its box's smaller side (px)
 
     @property
     def depth_used(self) -> bool:
@@ -175,7 +175,7 @@ class OnlineContext:
         if observation is None:
             return 0.0
         focal = 0.5 * (self.rig.fx + self.rig.fy)
-        return box_min_depth(min(observation.box_wh), focal, self.rig.radius)
+        return box_min_depth(observation.box_min, focal, self.rig.radius)
 
     def over_surface(self, plane: int, x: np.ndarray) -> bool:
         """Whether the state lies over (or under) the plane's surface: inside its extent, if it has one."""

@@ -103,8 +103,7 @@ def with_rolling(problem: SegmentProblem, solution: SegmentSolution) -> SegmentS
         trial_job = partial(_rolling_job, problem, floor, *base_job, a)
         base, trials = _search_starts(starts, trial_job, base_job, partial(_allowance, problem, end=end))
         best, best_score, best_allowance = base, base.chi2, 0.0
-        for start, trial in trials:
-            allowance = _allowance(problem, start, end)
+        for trial, allowance in trials:
             if trial.chi2 - allowance < best_score:
                 best, best_score, best_allowance = trial, trial.chi2 - allowance, allowance
         if best is not base:
@@ -144,12 +143,14 @@ def _search_starts(
     job_of: Callable[[int], tuple],
     base_job: tuple,
     allowance_of: Callable[[int], float],
-) -> tuple[SegmentSolution, list[tuple[int, SegmentSolution]]]:
-    """The flight's solve and (start, rolling trial) for the starts the search solves: all of
+) -> tuple[SegmentSolution, list[tuple[SegmentSolution, float]]]:
+    """The flight's solve and (rolling trial, its allowance) for the starts the search solves
+    (in the starts' order): all of
     them up to ``PROBES``; beyond, ``PROBES`` evenly spaced ones, then again inside the bracket
     of the best one's neighbours, until it holds ``PROBES`` unsolved starts or fewer, which are
     solved.  A round's solves run together (on the worker pool when there is one)."""
     solved: dict[int, SegmentSolution] = {}
+    allowance: dict[int, float] = {}
     score: dict[int, float] = {}
     base: list[SegmentSolution] = []
 
@@ -160,7 +161,8 @@ def _search_starts(
             base.append(trials.pop())
         for i, trial in zip(indices, trials, strict=True):
             solved[i] = trial
-            score[i] = trial.chi2 - allowance_of(starts[i])
+            allowance[i] = allowance_of(starts[i])
+            score[i] = trial.chi2 - allowance[i]
 
     lo, hi = 0, len(starts) - 1
     while True:
@@ -174,7 +176,7 @@ def _search_starts(
         inside = sorted(i for i in solved if lo <= i <= hi)
         at = inside.index(min(inside, key=score.__getitem__))
         lo, hi = inside[max(at - 1, 0)], inside[min(at + 1, len(inside) - 1)]
-    return base[0], [(starts[i], solved[i]) for i in sorted(solved)]
+    return base[0], [(solved[i], allowance[i]) for i in sorted(solved)]
 
 
 def _solve_trial(

@@ -65,8 +65,6 @@ class Measurements:
     conf: np.ndarray
     background: np.ndarray | None = None
     """z-depth of the court surface behind each detection (NaN: none), for depth-bleed tests."""
-    box_min: np.ndarray | None = None
-    """The box's smaller side (px, NaN unknown): ≈ the ball's diameter even when blurred."""
     box_wh: np.ndarray | None = None
     """(N, 2) the box's width and height (px, NaN unknown): the ball's disc swept over the
     exposure (:mod:`fmograph.smoother.box_size`)."""
@@ -80,6 +78,11 @@ class Measurements:
     @property
     def has_depth(self) -> np.ndarray:
         return np.isfinite(self.depth)
+
+    @property
+    def box_min(self) -> np.ndarray | None:
+        """The box's smaller side (px, NaN unknown): never smaller than the ball, bar occlusion."""
+        return None if self.box_wh is None else np.fmin(self.box_wh[:, 0], self.box_wh[:, 1])
 
     def subset(self, keep: np.ndarray) -> Measurements:
         """The rows selected by a mask or index array (every per-row field, optional ones too)."""
@@ -194,7 +197,6 @@ def prepare_measurements(detections: Detections, scene: Scene, options: Smoother
         depth_sigma=depth_sigma,
         conf=np.asarray(detections.conf, dtype=float),
         background=background,
-        box_min=np.fmin(box_wh[:, 0], box_wh[:, 1]),
         box_wh=box_wh,
     )
     return without_depths_beyond(meas, background, options) if scene.planes else meas
