@@ -36,9 +36,16 @@ def test_a_ball_resting_on_the_floor_rolls_on_and_one_above_it_falls(corner_shot
     assert 1.9 < speed[-1] < speed[0] <= 2.0  # drag only: still rolling after half a second
     normal_sigma = np.sqrt(np.einsum("i,kij,j->k", floor.normal, rolled.covariance[:, :3, :3], floor.normal))
     assert normal_sigma.max() < 0.05
-    # The fast online path gives the same forecast.
-    quick = fast(resting, covariance, 0.0, 0.5, 1 / 60)
-    np.testing.assert_array_equal(quick.state, rolled.state)
+    # The fast online path gives the same forecast (its Jacobians summed in another order), also
+    # with steps of several RK4 substeps.
+    for step in (1 / 60, 1 / 20):
+        rolled = forecast_states(
+            fast.model, fast.surfaces, resting, covariance, 0.0, 0.5, step, SmootherOptions()
+        )
+        quick = fast(resting, covariance, 0.0, 0.5, step)
+        np.testing.assert_allclose(quick.state, rolled.state, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(quick.covariance, rolled.covariance, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(quick.bounce_plane, rolled.bounce_plane)
 
     flying, _ = _floor_state(scene, 0.3)
     assert rolling_floor(fast.model, fast.surfaces, flying) == NO_PLANE

@@ -84,17 +84,30 @@ def rolling_transition(
     plane = surfaces.planes[floor]
     normal = plane.normal
     moved, F, _ = rolling_model(model, plane).propagate_with_jacobians(np.asarray(state, float)[None], dt)
-    along = np.eye(3) - np.outer(normal, normal)
-    keep = np.zeros((6, 6))
-    keep[:3, :3] = along
-    keep[3:, 3:] = along
     x_new = moved[0].copy()
     x_new[:3] -= float(plane.signed_distance(x_new[:3])) * normal
     x_new[3:] -= float(x_new[3:] @ normal) * normal
+    return x_new, along_plane(plane) @ F[0], rolling_noise(model, plane, dt)
+
+
+def along_plane(plane: ContactPlane) -> np.ndarray:
+    """(6, 6) projection of a state's position and velocity onto the plane's directions."""
+    along = np.eye(3) - np.outer(plane.normal, plane.normal)
+    keep = np.zeros((6, 6))
+    keep[:3, :3] = along
+    keep[3:, 3:] = along
+    return keep
+
+
+def rolling_noise(model: BallisticModel, plane: ContactPlane, dt: float) -> np.ndarray:
+    """(6, 6) process noise of one rolling step of ``dt``: the rolling white acceleration along
+    the plane, the contact and normal-speed σ² across it."""
+    normal = plane.normal
+    keep = along_plane(plane)
     Q = keep @ (model.Q(dt) * (ROLL_ACCEL_PSD / model.accel_psd)) @ keep
     Q[:3, :3] += ROLL_CONTACT_SIGMA**2 * np.outer(normal, normal)
     Q[3:, 3:] += ROLL_NORMAL_SPEED_SIGMA**2 * np.outer(normal, normal)
-    return x_new, keep @ F[0], Q
+    return Q
 
 
 def forecast_track(

@@ -7,6 +7,9 @@ a 0.2 s forecast at 60 fps), every frame.  Here the mean goes step by step witho
 formed afterwards in one vectorised pass from their stage velocities: the same derivative of
 the same discrete map, only summed in another order (it agrees to rounding).  A step whose RK4
 nodes cross a plane goes through ``first_contact`` and, for a bounce, ``predict``'s bounce branch.
+A ball resting on the floor rolls (``forecast.rolling_transition`` every step) the same way: the
+mean in plain floats, the Jacobians in one pass (a 0.2 s rolling forecast 1.47 → 0.43 ms median
+over a 30 s rally stream's rolling frames, scratch).
 """
 
 from __future__ import annotations
@@ -19,8 +22,9 @@ from factors import _single
 from factors._batch import single_substep_count
 from factors.bounce import ContactPlane
 from factors.motion import BallisticModel
+from factors.rolling import rolling_model
 from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_transition, first_contact
-from fmograph.smoother.forecast import Forecast, forecast_states, resting_on
+from fmograph.smoother.forecast import Forecast, along_plane, resting_on, rolling_noise
 from fmograph.smoother.graph import rolling_plane
 from fmograph.smoother.options import SmootherOptions
 
@@ -51,12 +55,9 @@ class FastForecaster:
         self, state: np.ndarray, covariance: np.ndarray, t0: float, horizon: float, step: float
     ) -> Forecast:
         """As ``forecast_states(model, surfaces, state, covariance, t0, horizon, step, options)``."""
-        if self._floor is not None and resting_on(self._floor, state):
-            # A ball rolling on the floor (rare, and no RK4 crossings to follow): the plain path.
-            return forecast_states(
-                self.model, self.surfaces, state, covariance, t0, horizon, step, self.options
-            )
         steps = int(np.floor(horizon / step + 1e-9))
+        if self._floor is not None and resting_on(self._floor, state):
+            return self._rolling(state, covariance, t0, steps, step)
         states = np.empty((steps, 6))
         transitions = np.empty((steps, 6, 6))
         noises = np.empty((steps, 6, 6))
@@ -123,6 +124,42 @@ class FastForecaster:
         covariances = 0.5 * (covariances + covariances.transpose(0, 2, 1))
         return Forecast(t=t0 + step * np.arange(1, steps + 1), state=states, covariance=covariances,
                         bounce_plane=planes)  # fmt: skip
+
+    def _rolling(
+        self, state: np.ndarray, covariance: np.ndarray, t0: float, steps: int, step: float
+    ) -> Forecast:
+        """``forecast_states``' rolling branch (``forecast.rolling_transition`` every step): the
+        mean step by step in plain floats, the Jacobians in one vectorised pass afterwards."""
+        floor = self._floor
+        assert floor is not None
+        normal, offset = floor.normal, float(floor.offset)
+        rolling = rolling_model(self.model, floor)
+        constants = (*rolling.gravity.tolist(), float(rolling.drag))
+        substeps = single_substep_count(step, self.model.max_step)
+        h = step / substeps
+        states = np.empty((steps, 6))
+        starts: list[list[float]] = []
+        x = np.asarray(state, dtype=float).tolist()
+        for i in range(steps):
+            for _ in range(substeps):
+                starts.append(x)
+                x = _single.rk4(constants, x, h)
+            moved = np.array(x)
+            moved[:3] -= (float(moved[:3] @ normal) - offset) * normal
+            moved[3:] -= float(moved[3:] @ normal) * normal
+            states[i] = moved
+            x = moved.tolist()
+        jacobians = rk4_transitions(np.array(starts)[:, 3:], h, constants)
+        transitions = along_plane(floor) @ _chain(jacobians.reshape(steps, substeps, 6, 6))
+        noise = rolling_noise(self.model, floor, step)
+        covariances = np.empty((steps, 6, 6))
+        P = np.asarray(covariance, dtype=float)
+        for i in range(steps):
+            P = transitions[i] @ P @ transitions[i].T + noise
+            P = 0.5 * (P + P.T)
+            covariances[i] = P
+        return Forecast(t=t0 + step * np.arange(1, steps + 1), state=states, covariance=covariances,
+                        bounce_plane=np.full(steps, NO_PLANE))  # fmt: skip
 
     def _bounce_step(self, x: np.ndarray, dt: float, plane: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """predict's bounce branch: (state after dt, its Jacobian, the step's process noise)."""
