@@ -462,6 +462,10 @@ def _problem(
         focal = 0.5 * (ctx.scene.camera.fx + ctx.scene.camera.fy)
         box = meas.box_min[m]
         min_range = np.full(len(segment.t), np.nan)
+        # Without setup.box_min_depth's 1 px slack (which keeps the online rule from ending a far
+        # ball's track on a 1 px box): here the bound is a soft factor, and with the slack 120
+        # runs (scenarios 1–5 and rallies, seeds 0–9, both dropouts) moved both ways, means
+        # 4.19 → 4.22 cm (default dropout) and 6.03 → 5.86 (sensor's), session 18.
         with np.errstate(divide="ignore", invalid="ignore"):
             min_range[state_index] = np.where(
                 box > 0, MIN_RANGE_FRACTION * focal * 2.0 * ctx.scene.ball.radius / box, np.nan
