@@ -31,9 +31,10 @@ class SmootherOptions:
     """Prior fraction of a small ball's depths that read what lies behind it instead (stereo
     sees through a ball a few pixels wide: the wall, or a player).  The online smoother's seeds
     weigh a depth near the plane behind by it (``filter.seed_depth``), and the batch's
-    re-association against the smoothed track drops a depth behind it where the bleed is the
-    likelier reading (``gating.bleed_more_likely``: about 3σ behind instead of the χ² gate's
-    3.9σ); 0 turns that test off.  The filter's and the online smoother's gates, against a
+    re-association against the smoothed track drops a depth behind it where the bleed (the
+    plane behind read through the ball, or something between) is the likelier reading
+    (``gating.bleed_more_likely``: about 3σ behind instead of the χ² gate's 3.9σ, nearer for a
+    reading at the plane); 0 turns that test off.  The filter's and the online smoother's gates, against a
     prediction whose range may be overconfident after a stretch without depth, keep the χ²
     gate alone (with the test there too, 20 seeds of sensor-dropout runs lost two to a wrong
     basin: mean 7.41 → 8.02 cm)."""
