@@ -407,6 +407,21 @@ def test_a_stretch_that_contradicts_its_depths_is_relaunched_from_them() -> None
     assert ade(track, shot_truth(shot)) < 0.25
 
 
+def test_depths_dropped_one_by_one_after_a_hit_before_a_wall_are_relaunched_through_it() -> None:
+    """Rally 7 with the sensor's depth dropout: a hit 6 frames before a front-wall bounce, seen
+    without depth, is fitted as two hits 4-5 m short of the wall; the depths after it sit 2-3σ
+    beyond the track, under the gate, and each re-association drops more of them.  Re-checked
+    once the track is settled, the run of dropped depths is re-launched from the hit through the
+    wall, past the spurious second hit (without: 32.7 cm ADE over the rally)."""
+    from fmograph.metrics import ade
+
+    shot, detections, _ = simulated_case("rally", 7, NoiseParams(depth_dropout="sensor"))
+    track = smooth_batch(detections, shot.scene)
+    assert ade(track, shot_truth(shot)) < 0.1
+    front = [b for b in track.bounces if b.plane == "front" and 3.35 < b.t < 3.45]
+    assert front  # the bounce at 3.40 s, which two hits stood in for
+
+
 def test_a_head_relaunched_from_its_depths_stops_at_the_next_hit() -> None:
     """Rally 3: the track's head is 2-4 m too far for its first 12 frames against the depths there,
     and a hit follows at frame 45.  The flight fitted to the head's own depth points must run to
@@ -551,3 +566,49 @@ def test_a_hit_placed_an_interval_late_is_moved_to_where_it_happened() -> None:
     kinds[intervals] = HIT
     placed = solve_segment(problem, segment.state, kinds, with_covariance=False)
     assert np.flatnonzero(batch._shift_hits(problem, placed).kinds == HIT).tolist() == intervals
+
+
+def test_a_launch_through_a_wall_bounce_finds_the_velocity_that_reaches_the_depths(corner_shot) -> None:
+    """The depth points after a wall bounce, seen from a state before it: the gravity-only
+    launch aims at them straight (through the wall), the launch through the bounce model finds
+    the velocity that bounces there (the drive to the front wall seen without depth)."""
+    import fmograph.smoother.batch as batch
+    from fmograph.smoother.options import SmootherOptions
+    from fmograph.smoother.setup import prepare_measurements
+
+    shot, detections, _ = corner_shot
+    options = SmootherOptions()
+    ctx = batch._Context(
+        prepare_measurements(detections, shot.scene, options), shot.scene, options,
+        batch.scene_surfaces(shot.scene),
+    )  # fmt: skip
+    flight = shot.flight
+    fps = shot.scene.camera.fps
+    events = flight.events
+    # A wall contact with no other contact for 0.1 s before it and 0.2 s after it.
+    wall = next(
+        e
+        for k, e in enumerate(events)
+        if e.plane not in ("floor", "hit")
+        and (k == 0 or e.t - events[k - 1].t > 0.1)
+        and (k + 1 == len(events) or events[k + 1].t - e.t > 0.2)
+    )
+    contact = int(np.floor(float(wall.t) * fps))
+    anchor, end = contact - 6, contact + 11
+    point_state = np.arange(contact + 3, end + 1, 2)
+    rng = np.random.default_rng(0)
+    points = flight.position[point_state] + rng.normal(0.0, 0.05, (point_state.size, 3))
+    t = np.asarray(flight.t)
+    state = np.r_[flight.position[anchor], 0.0, 0.0, 0.0]  # the track's position, any velocity
+    through = batch._launched_through(ctx, t, state, anchor, end, point_state, points)
+    assert through is not None
+    np.testing.assert_array_equal(through[:3], state[:3])
+    truth = flight.velocity[anchor]
+    assert np.linalg.norm(through[3:] - truth) < 0.05 * np.linalg.norm(truth)
+    # Aimed straight at them under gravity alone (``launch.launch_velocity``'s fit, over all the
+    # points): far off, the bounce reversed the normal part.
+    dt = (t[point_state] - t[anchor])[:, None]
+    straight = np.median((points - state[:3] - 0.5 * np.asarray(shot.scene.gravity) * dt**2) / dt, axis=0)
+    assert np.linalg.norm(straight - truth) > 0.3 * np.linalg.norm(truth)
+    # Too few depth points beyond the anchor: no launch.
+    assert batch._launched_through(ctx, t, state, anchor, end, point_state[:3], points[:3]) is None

@@ -493,7 +493,6 @@ def _weak_prior(segment: FilteredSegment) -> tuple[np.ndarray, np.ndarray]:
 
 def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: bool = True) -> _SegmentResult:
     """Robust pass → racquet-hit search → hard χ² re-association on Gaussian solves."""
-    options = ctx.options
     association = segment.association.copy()
     kinds = np.zeros(len(segment.t) - 1, dtype=int)
     # The filter's bounce decisions seed the schedule (its interval k−1→k is ours k−1).
@@ -523,12 +522,40 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
     repaired = _repair_by_contacts(ctx, robust_problem, repaired, contacts)
     if repaired is not robust:
         robust = _pruned(ctx, robust_problem, repaired)
-    kinds = np.where(robust.kinds == HIT, HIT, 0)
-    planes, states = robust.planes, robust.states
     association, depth_used, *_ = _reassociate(ctx, segment, robust, association, all_depth)
     association, depth_used = _verify_ends(ctx, segment, association, depth_used, robust)
-    solution, previous = robust, None
-    for _ in range(options.max_outer_iterations):
+    solution, association, depth_used = _settled(ctx, segment, robust, association, depth_used)
+    # The re-association judges each depth alone: a run of depths that all read beyond the
+    # track (leave-one-out, or as bleeds) is dropped piece by piece, each re-solve moving the
+    # track further from the rest.  Re-solved from those depths once the run stands out.
+    repaired = _repair_depth_runs(ctx, robust_problem, segment, solution, association)
+    if repaired is not solution:
+        repaired = _pruned(ctx, robust_problem, repaired)
+        association, depth_used, *_ = _reassociate(ctx, segment, repaired, association, all_depth)
+        solution, association, depth_used = _settled(ctx, segment, repaired, association, depth_used)
+    settled = _problem(ctx, segment, association, depth_used)
+    solution = _final_solve(settled, with_rolling(settled, solution))
+    _, _, index, distance2, reason = _reassociate(ctx, segment, solution, association, depth_used)
+    # A candidate the last scoring would take but the track does not use: taking it made the
+    # track worse (``_regressed``) or the re-association ran out of iterations.
+    kept = association[ctx.meas.frame[index] - int(segment.frame[0])] == index
+    reason = np.where((reason == "") & ~kept, UNDONE, reason)
+    return _SegmentResult(solution, association, depth_used, index, distance2, reason)
+
+
+def _settled(
+    ctx: _Context,
+    segment: FilteredSegment,
+    start: SegmentSolution,
+    association: np.ndarray,
+    depth_used: np.ndarray,
+) -> tuple[SegmentSolution, np.ndarray, np.ndarray]:
+    """Gaussian solves alternated with re-associations from ``start`` until the association
+    stops changing (or a re-association makes the track worse): (solution, association, depths)."""
+    kinds = np.where(start.kinds == HIT, HIT, 0)
+    planes, states = start.planes, start.states
+    solution, previous = start, None
+    for _ in range(ctx.options.max_outer_iterations):
         problem = _problem(ctx, segment, association, depth_used)
         solution = solve_segment(problem, states, kinds, initial_planes=planes)
         if previous is not None and _regressed(ctx, segment, previous, (solution, association, depth_used)):
@@ -540,14 +567,7 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
             break
         previous = (solution, association, depth_used)
         association, depth_used = new_association, new_depth
-    settled = _problem(ctx, segment, association, depth_used)
-    solution = _final_solve(settled, with_rolling(settled, solution))
-    _, _, index, distance2, reason = _reassociate(ctx, segment, solution, association, depth_used)
-    # A candidate the last scoring would take but the track does not use: taking it made the
-    # track worse (``_regressed``) or the re-association ran out of iterations.
-    kept = association[ctx.meas.frame[index] - int(segment.frame[0])] == index
-    reason = np.where((reason == "") & ~kept, UNDONE, reason)
-    return _SegmentResult(solution, association, depth_used, index, distance2, reason)
+    return solution, association, depth_used
 
 
 def _final_solve(problem: SegmentProblem, solution: SegmentSolution) -> SegmentSolution:
@@ -752,10 +772,13 @@ def _repair_depth_runs(
         starts = _launch_starts(
             ctx, problem.t, solution, (a, b), stretch, (before, after), (point_state, points)
         )
-        current, *trials = _solve_all([current_job, *(_job(local, start, kinds) for start in starts)])
-        best, best_cost = None, _truncated_cost(local, current)
+        current, *trials = _solve_all(
+            [current_job, *(_job(local, start, np.where(dropped, 0, kinds)) for start, dropped in starts)]
+        )
+        # Scored with the hits charged: a start may drop one.
+        best, best_cost = None, _scored(local, current)[0]
         for trial in trials:
-            cost = _truncated_cost(local, trial)
+            cost = _scored(local, trial)[0]
             if cost < best_cost:
                 best, best_cost = trial, cost
         if best is None:
@@ -797,13 +820,18 @@ def _launch_starts(
     stretch: tuple[int, int],
     agreeing: tuple[np.ndarray, np.ndarray],
     depth_points: tuple[np.ndarray, np.ndarray],
-) -> list[np.ndarray]:
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Starts for the window's states (a..b), each one flight through the motion and bounce model
     from a launch state: the last state before the stretch that agrees with its depths (or the
     far side of a hit in the window: its position is the track's, its velocity the stretch's)
     carried forwards with the velocity of the depth points after it; the first after the stretch
-    (or the near side of a hit) carried backwards likewise; and the state the stretch's own depth
-    points fit best, carried both ways to the window's edges or the nearest hits."""
+    (or the near side of a hit) carried backwards likewise; the last agreeing state and the far
+    side of each hit launched through the bounce model to the depth points up to the next hit,
+    and past it with that hit dropped (``_launched_through``: a hit the pixels put where a bounce
+    was — without depth between two free velocity changes a flight can take any range along its
+    rays); and the state the stretch's own depth points fit best, carried both ways to the
+    window's edges or the nearest hits.  Each start comes with the window's intervals whose hit it
+    drops (a mask over ``solution.kinds[a:b]``)."""
     a, b = window
     before, after = agreeing
     point_state, points = depth_points
@@ -813,29 +841,107 @@ def _launch_starts(
     # (anchor, launch state or None, the states its flight replaces).  One-sided flights run
     # through the stretch only: beyond it the track agrees with its depths, and a long flight
     # drifts off it.
-    launches: list[tuple[int, np.ndarray | None, tuple[int, int]]] = []
+    kept = np.zeros(b - a, dtype=bool)
+    launches: list[tuple[int, np.ndarray | None, tuple[int, int], np.ndarray]] = []
     for anchor in map(int, (*before[-1:], *hits)):
         launched = launch_velocity(gravity, t, states[anchor, :3], anchor, point_state, points, 1)
-        launches.append((anchor, launched, (anchor, max(anchor, stretch[1]))))
+        launches.append((anchor, launched, (anchor, max(anchor, stretch[1])), kept))
+        # Through the bounce model to the depth points up to the next hit: a wall between the
+        # anchor and the points (the drive to the front wall seen without depth).
+        later = hits[hits > anchor]
+        end = int(later[0]) if later.size else b
+        through = _launched_through(ctx, t, states[anchor], anchor, end, point_state, points)
+        if through is not None:
+            launches.append((anchor, through, (anchor, end), kept))
+        if later.size:
+            # ... or past the next hit, dropped: a hit the pixels put where the bounce was.
+            dropped = kept.copy()
+            dropped[int(later[0]) - a] = True
+            beyond = int(later[1]) if later.size > 1 else b
+            through = _launched_through(ctx, t, states[anchor], anchor, beyond, point_state, points)
+            if through is not None:
+                launches.append((anchor, through, (anchor, beyond), dropped))
     for anchor in map(int, (*after[:1], *(hits + 1))):
         launched = launch_velocity(gravity, t, states[anchor, :3], anchor, point_state, points, -1)
-        launches.append((anchor, launched, (min(anchor, stretch[0]), anchor)))
+        launches.append((anchor, launched, (min(anchor, stretch[0]), anchor), kept))
     inside = point_state[(point_state >= a) & (point_state <= b)]
     if inside.size:
         support = np.array([np.sum(np.abs(inside - k) <= LAUNCH_STATES // 2) for k in inside])
         anchor = int(inside[int(np.argmax(support))])
         # A fitted state's flight runs both ways, to the window's edges or its hits, whichever first.
         around = (int(max(hits[hits < anchor] + 1, default=a)), int(min(hits[hits >= anchor], default=b)))
-        launches.append((anchor, fitted_state(gravity, t, anchor, point_state, points), around))
+        launches.append((anchor, fitted_state(gravity, t, anchor, point_state, points), around, kept))
     starts = []
-    for anchor, launched, (lo, hi) in launches:
+    for anchor, launched, (lo, hi), dropped in launches:
         if launched is None:
             continue
         start = states[a : b + 1].copy()
         flight = np.repeat(launched[None], hi - lo + 1, axis=0)
         start[lo - a : hi + 1 - a] = _propagated(ctx, flight, t[lo : hi + 1], anchor - lo)
-        starts.append(start)
+        starts.append((start, dropped))
     return starts
+
+
+THROUGH_MIN_POINTS = 4
+"""Depth points a launch through the bounce model needs (3 velocity components to fit)."""
+THROUGH_ITERATIONS = 8
+"""Gauss–Newton iterations from the best of the first guesses (each first refined twice)."""
+
+
+def _launched_through(
+    ctx: _Context,
+    t: np.ndarray,
+    state: np.ndarray,
+    anchor: int,
+    end: int,
+    point_state: np.ndarray,
+    points: np.ndarray,
+) -> np.ndarray | None:
+    """The state at ``anchor`` (its position kept) whose flight through the motion and bounce
+    model passes nearest the depth points of states anchor+1..end: Gauss–Newton on the velocity
+    from the gravity-only fit and from that fit to the points mirrored in each plane (a bounce
+    between), the points beyond 3 median misfits left out (bleeds); None with too few points."""
+    inside = (point_state > anchor) & (point_state <= end)
+    if np.sum(inside) < THROUGH_MIN_POINTS:
+        return None
+    offsets = point_state[inside] - anchor
+    targets = points[inside]
+    times = t[anchor : end + 1]
+    position = np.asarray(state[:3], dtype=float)
+    gravity = np.asarray(ctx.scene.gravity, dtype=float)
+    dt = (t[point_state[inside]] - t[anchor])[:, None]
+
+    def misfit(velocity: np.ndarray) -> np.ndarray:
+        flight = np.repeat(np.r_[position, velocity][None], len(times), axis=0)
+        path = _propagated(ctx, flight, times, 0)[offsets, :3]
+        return (path - targets).ravel()
+
+    def refined(velocity: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
+        keep = np.ones(offsets.size, dtype=bool)
+        for _ in range(iterations):
+            r = misfit(velocity)
+            jacobian = np.column_stack([(misfit(velocity + 1e-3 * e) - r) / 1e-3 for e in np.eye(3)])
+            rows = np.repeat(keep, 3)
+            step, *_ = np.linalg.lstsq(jacobian[rows], -r[rows], rcond=None)
+            velocity = velocity + step
+            distance = np.linalg.norm(misfit(velocity).reshape(-1, 3), axis=1)
+            keep = distance <= 3.0 * max(float(np.median(distance)), 1e-3)
+            if np.linalg.norm(step) < 1e-3:
+                break
+        distance = np.linalg.norm(misfit(velocity).reshape(-1, 3), axis=1)
+        return velocity, float(np.median(distance))
+
+    guesses = []
+    for plane in (None, *ctx.surfaces.planes):
+        aimed = targets
+        if plane is not None:
+            aimed = targets - 2.0 * np.asarray(plane.signed_distance(targets))[:, None] * plane.normal
+        guesses.append(np.median((aimed - position - 0.5 * gravity * dt**2) / dt, axis=0))
+    tried = sorted((refined(guess, 2) for guess in guesses), key=lambda pair: pair[1])
+    velocity, _ = refined(tried[0][0], THROUGH_ITERATIONS)
+    if not np.all(np.isfinite(velocity)) or np.linalg.norm(velocity) >= ctx.options.max_speed:
+        return None
+    return np.r_[position, velocity]
 
 
 def _with_hits(problem: SegmentProblem, solution: SegmentSolution, plan: _HitPlan) -> SegmentSolution:
