@@ -77,12 +77,12 @@ def test_kalman_update_is_the_joseph_form() -> None:
 
 def test_a_depth_is_a_bleed_where_the_posterior_says_so() -> None:
     """The bleed test is Bayes' rule between the ball's Gaussian reading and a bleed that reads
-    the plane behind or something spread uniformly up to it (blurred by the same noise): checked
-    against the posterior computed by hand, and it never calls a depth in front of the track a
-    bleed."""
+    something spread uniformly up to the plane behind or that plane itself (each with the bleed
+    rate, blurred by the same noise): checked against the posterior computed by hand, and it
+    never calls a depth in front of the track a bleed."""
     from math import erf, exp, pi, sqrt
 
-    from fmograph.smoother.gating import BLEED_AT_PLANE, bleed_more_likely
+    from fmograph.smoother.gating import bleed_more_likely
 
     sigma, span, rate = 0.3, 3.0, 0.05
     behind = np.linspace(-1.5, 3.5, 501)
@@ -94,21 +94,21 @@ def test_a_depth_is_a_bleed_where_the_posterior_says_so() -> None:
     def bleed_density(d: float) -> float:
         cdf = lambda x: 0.5 * (1.0 + erf(x / sqrt(2.0)))  # noqa: E731
         between = (cdf(d / sigma) - cdf((d - span) / sigma)) / span
-        return rate * ((1 - BLEED_AT_PLANE) * between + BLEED_AT_PLANE * gaussian(d - span))
+        return rate * (between + gaussian(d - span))
 
-    by_hand = [d > 0 and bleed_density(d) > (1 - rate) * gaussian(d) for d in behind]
+    by_hand = [d > 0 and bleed_density(d) > (1 - 2 * rate) * gaussian(d) for d in behind]
     np.testing.assert_array_equal(decided, by_hand)
     assert not decided[behind < 0].any()
     # For a few metres of span the boundary sits near 3σ behind, inside the 3.9σ χ² gate.
     boundary = behind[np.argmax(decided)] / sigma
-    assert 2.7 < boundary < 3.4
-    # A depth that reads the plane itself is a bleed sooner: with the ball 2.7σ in front of the
+    assert 2.7 < boundary < 3.2
+    # A depth that reads the plane itself is a bleed sooner: with the ball 2.5σ in front of the
     # wall a reading at the wall is one (a bleed spread uniformly up to the wall would not be:
     # its density there is half the bleed rate over the span), the ball's own reading is not.
-    near = 2.7 * sigma
+    near = 2.5 * sigma
     at_wall = bleed_more_likely(np.array([near, 0.3 * sigma]), sigma**2, near, rate)
     assert at_wall.tolist() == [True, False]
-    assert rate * 0.5 / near < (1 - rate) * gaussian(near)
+    assert rate * 0.5 / near < (1 - 2 * rate) * gaussian(near)
     # A wider spread of possible bleeds (a far wall) makes any one bleed less likely: the gate widens.
     wide = bleed_more_likely(behind, np.full(behind.shape, sigma**2), np.full(behind.shape, 30.0), rate)
     assert behind[np.argmax(wide)] > behind[np.argmax(decided)]

@@ -181,12 +181,12 @@ def bleed_more_likely(
 
     A stereo matcher that loses a small ball reads what lies behind it, never in front, so a
     depth ``behind`` the predicted surface (m, > 0 when farther) is either the ball's reading
-    (Gaussian with the predictive ``variance``) or, with prior rate ``bleed_rate``, a reading of
-    what lies behind: the plane at ``span`` (m) itself (the wall seen through the ball, share
-    ``BLEED_AT_PLANE``) or something anywhere between (a player: uniform on the span), both
-    blurred by the same Gaussian.  True where the bleed's posterior is the larger; a depth in
-    front of the track is never a bleed.  For a few metres of span the boundary sits near 3σ
-    behind (the symmetric χ² gate's is 3.9σ), and nearer where the depth reads the plane; as
+    (Gaussian with the predictive ``variance``) or a reading of what lies behind, each kind with
+    prior rate ``bleed_rate``: something anywhere on the ``span`` (m) between the ball and the
+    plane behind it (a player: uniform on the span), or that plane itself (the wall seen through
+    the ball), both blurred by the same Gaussian.  True where a bleed's posterior is the larger; a
+    depth in front of the track is never a bleed.  For a few metres of span the boundary sits near
+    3σ behind (the symmetric χ² gate's is 3.9σ), and nearer where the depth reads the plane; as
     the span shrinks below σ (a ball at the wall) the readings coincide and the prior keeps the
     ball's.
     """
@@ -194,17 +194,11 @@ def bleed_more_likely(
     with np.errstate(invalid="ignore", divide="ignore"):
         sd = np.sqrt(variance)
         normal = 1.0 / (np.sqrt(2.0 * np.pi) * sd)
-        ball = (1.0 - bleed_rate) * np.exp(-0.5 * (behind / sd) ** 2) * normal
+        ball = (1.0 - 2.0 * bleed_rate) * np.exp(-0.5 * (behind / sd) ** 2) * normal
         between = (ndtr(behind / sd) - ndtr((behind - span) / sd)) / span
         at_plane = np.exp(-0.5 * ((behind - span) / sd) ** 2) * normal
-        bleed = bleed_rate * ((1.0 - BLEED_AT_PLANE) * between + BLEED_AT_PLANE * at_plane)
+        bleed = bleed_rate * (between + at_plane)
         return (behind > 0.0) & (span > 0.0) & (bleed > ball)
-
-
-BLEED_AT_PLANE = 0.5
-"""Of the bleeds, the share that reads the plane behind the ball itself (the rest: something
-between, uniform).  Neither kind dominates everywhere — a wall behind a small ball reads as the
-wall, a player crossing behind it as the player — so the prior splits them evenly."""
 
 
 def assign_nearest(
