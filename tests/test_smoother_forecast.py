@@ -46,6 +46,7 @@ def test_a_ball_resting_on_the_floor_rolls_on_and_one_above_it_falls(corner_shot
         np.testing.assert_allclose(quick.state, rolled.state, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(quick.covariance, rolled.covariance, rtol=0, atol=1e-12)
         np.testing.assert_array_equal(quick.bounce_plane, rolled.bounce_plane)
+    assert fast(resting, covariance, 0.0, 0.01, 1 / 60).state.shape == (0, 6)  # under one step
 
     flying, _ = _floor_state(scene, 0.3)
     assert rolling_floor(fast.model, fast.surfaces, flying) == NO_PLANE

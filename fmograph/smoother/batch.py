@@ -492,7 +492,8 @@ def _weak_prior(segment: FilteredSegment) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: bool = True) -> _SegmentResult:
-    """Robust pass → racquet-hit search → hard χ² re-association on Gaussian solves."""
+    """Robust pass → racquet-hit search → hard χ² re-association on Gaussian solves → the
+    depth-run repair once more on the settled track → the final solve."""
     association = segment.association.copy()
     kinds = np.zeros(len(segment.t) - 1, dtype=int)
     # The filter's bounce decisions seed the schedule (its interval k−1→k is ours k−1).

@@ -56,7 +56,7 @@ class FastForecaster:
     ) -> Forecast:
         """As ``forecast_states(model, surfaces, state, covariance, t0, horizon, step, options)``."""
         steps = int(np.floor(horizon / step + 1e-9))
-        if self._floor is not None and resting_on(self._floor, state):
+        if self._floor is not None and resting_on(self._floor, state) and steps > 0:
             return self._rolling(state, covariance, t0, steps, step)
         states = np.empty((steps, 6))
         transitions = np.empty((steps, 6, 6))
