@@ -919,18 +919,18 @@ def _launched_through(
 
     def refined(velocity: np.ndarray, iterations: int) -> tuple[np.ndarray, float]:
         keep = np.ones(offsets.size, dtype=bool)
+        r = misfit(velocity)
         for _ in range(iterations):
-            r = misfit(velocity)
             jacobian = np.column_stack([(misfit(velocity + 1e-3 * e) - r) / 1e-3 for e in np.eye(3)])
             rows = np.repeat(keep, 3)
             step, *_ = np.linalg.lstsq(jacobian[rows], -r[rows], rcond=None)
             velocity = velocity + step
-            distance = np.linalg.norm(misfit(velocity).reshape(-1, 3), axis=1)
+            r = misfit(velocity)  # the next iteration's residual too
+            distance = np.linalg.norm(r.reshape(-1, 3), axis=1)
             keep = distance <= 3.0 * max(float(np.median(distance)), 1e-3)
             if np.linalg.norm(step) < 1e-3:
                 break
-        distance = np.linalg.norm(misfit(velocity).reshape(-1, 3), axis=1)
-        return velocity, float(np.median(distance))
+        return velocity, float(np.median(np.linalg.norm(r.reshape(-1, 3), axis=1)))
 
     guesses = []
     for plane in (None, *ctx.surfaces.planes):

@@ -587,7 +587,7 @@ class OnlineSmoother:
         newest = window.newest()[0]
         if not self.context.possible(newest):
             self._lost_track = True  # outside the room or at the camera: not the ball any more
-        elif not self.context.possible(newest, min_depth=self.context.box_min_depth(observation)):
+        elif not self.context.possible(newest, min_depth=window.newest_box_depth):
             # Nearer the camera than its box allows: a window without depth sliding into the lens,
             # which the closing iterations would pull further in.
             self._lost_track = self._lost_to_box = True

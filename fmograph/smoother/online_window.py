@@ -479,6 +479,12 @@ class TrackWindow:
     # Internals
     # ------------------------------------------------------------------------------------------
 
+    @property
+    def newest_box_depth(self) -> float:
+        """The newest frame's ``OnlineContext.box_min_depth`` (0 without a detection there)."""
+        box_t, box_depth = self._box_depth
+        return box_depth if box_t == self.newest_t else 0.0
+
     def _note_frame(self, frame: int, t: float, observation: Observation | None) -> None:
         if observation is not None:
             self._box_depth = (t, self.context.box_min_depth(observation))
