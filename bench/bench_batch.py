@@ -1,6 +1,7 @@
 """Issue 4's accuracy benchmark: batch smoother vs reference, CA-RTS and an oracle, per scenario.
 
     python bench/bench_batch.py [--seeds 10] [--scenarios 1,2,3,4,5,rally] [--workers 2] [--out FILE]
+                                [--depth-dropout uniform|sensor] [--fps 60]
 
 Prints, per scenario and tracker, medians over seeds of: 3D ADE (cm), p95 error (cm), AMD (paper and
 calibrated), coverage, outlier precision / recall, and forecast error at 0.1, 0.2 and 0.5 s (detections
@@ -150,9 +151,9 @@ class RunResult:
     seconds_per_frame: float
 
 
-def run_one(job: tuple[str, int, str]) -> list[RunResult]:
-    scenario, seed, depth_dropout = job
-    shot = make_scenario(scenario, seed)
+def run_one(job: tuple[str, int, str, float]) -> list[RunResult]:
+    scenario, seed, depth_dropout, fps = job
+    shot = make_scenario(scenario, seed, fps=fps)
     detections, labels = detections_from_truth(shot, NoiseParams(depth_dropout=depth_dropout), seed=seed)
     truth = shot_truth(shot)
     results = []
@@ -206,9 +207,16 @@ def main(argv: list[str] | None = None) -> int:
         help="how true detections lose their depth: uniformly (default) or as the rendered stereo "
         "sensor loses a small, blurred ball (far and fast balls mostly have none)",
     )
+    parser.add_argument(
+        "--fps",
+        type=float,
+        default=60.0,
+        help="the simulated camera's frame rate (a ZED 2i films 720p at 60, 1080p at 30); the "
+        "exposure stays half a frame period, so a slower camera also blurs a fast ball more",
+    )
     args = parser.parse_args(argv)
     scenarios = args.scenarios.split(",")
-    jobs = [(s, seed, args.depth_dropout) for s in scenarios for seed in range(args.seeds)]
+    jobs = [(s, seed, args.depth_dropout, args.fps) for s in scenarios for seed in range(args.seeds)]
     with ProcessPoolExecutor(args.workers) as pool:
         results = [r for rs in pool.map(run_one, jobs) for r in rs]
 

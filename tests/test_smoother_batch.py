@@ -323,6 +323,26 @@ def test_one_ball_per_frame_gives_shared_frames_to_the_track_the_detector_believ
     assert [(int(s.frame[0]), int(s.frame[-1])) for s in kept] == [(35, 42), (43, 80)]
 
 
+def test_one_ball_per_frame_gives_shared_frames_to_the_track_that_took_the_detections_there() -> None:
+    """A track coasting through a hit it missed takes one stray detection of the ball's new
+    flight while the tentative following that flight waits to confirm: the frames both hold go
+    to the tentative, which took several there, with or without the detector's confidences."""
+    from dataclasses import replace
+
+    coasting, ball = _segment(20, 47), _segment(40, 80)
+    association = np.arange(28)
+    association[20:27] = -1  # frames 40–46: nothing; frame 47: the stray detection
+    coasting = replace(coasting, association=association)
+    ball = replace(ball, association=100 + np.arange(41))
+    for conf in (None, np.full(200, 0.5)):
+        kept = one_ball_per_frame([coasting, ball], conf)
+        assert [(int(s.frame[0]), int(s.frame[-1])) for s in kept] == [(20, 39), (40, 80)]
+    # Two detections there each: the earlier track keeps its frames, as before.
+    association[22] = 22
+    kept = one_ball_per_frame([replace(coasting, association=association), ball], np.full(200, 0.5))
+    assert [(int(s.frame[0]), int(s.frame[-1])) for s in kept] == [(20, 47), (48, 80)]
+
+
 def _settled_problem(scenario: str, seed: int):
     """(shot, context, segment, problem) of the longest track batch smoothing leaves on a
     simulated case, its accepted detections and depths as the problem's measurements."""

@@ -143,10 +143,12 @@ def _smooth_batch(
         )
 
     segments = joined(likely_tracks(segments, meas.conf))
+    # Tracks left end to end once their overlap is resolved follow one ball: joined again (on
+    # sensor-dropout rallies a split there left each piece's depthless stretch to its own graph).
+    segments = joined(one_ball_per_frame(segments, meas.conf))
     # A depthless track that the next one continues, once their overlap is trimmed, is joined to
     # it on that track's flight (:mod:`continuation`).  Started from the propagated flight where
     # join_segments joins (a gap, no overlap), the head did worse: there a hit often lies between.
-    segments = one_ball_per_frame(segments, meas.conf)
     segments = attach_unranged_heads(
         segments, meas, rig, model, ctx.surfaces, options, max_gap_frames, join=joined
     )
@@ -323,9 +325,10 @@ def one_ball_per_frame(
 
     Overlaps come from a tentative's history when it takes over (its first frames precede the
     switch).  The later track gives up the frames the earlier one holds; a track left with
-    fewer than half of its frames is dropped whole (its detections stay rejected).  With the
-    detector's confidence ``conf`` (per measurement), the frames both hold go to the track
-    whose detections there the detector believes more: a tentative that took over from a
+    fewer than half of its frames is dropped whole (its detections stay rejected).  The frames
+    both hold go to the later track instead where it took two detections or more there and the
+    earlier one at most one, or, with the detector's confidence ``conf`` (per measurement),
+    where the detector believes its detections there more: a tentative that took over from a
     track following a distractor (a player's hand) followed the ball over those frames, and
     the earlier track then ends where the later one starts.
     """
@@ -333,7 +336,7 @@ def one_ball_per_frame(
     for segment in sorted(segments, key=lambda s: int(s.frame[0])):
         if kept and segment.frame[0] <= kept[-1].frame[-1]:
             previous = kept[-1]
-            if conf is not None and _believed_over(segment, previous, conf):
+            if _believed_over(segment, previous, conf):
                 stop = int(np.searchsorted(previous.frame, segment.frame[0]))
                 if stop >= 2:
                     kept[-1] = _slice(previous, 0, stop)
@@ -349,17 +352,24 @@ def one_ball_per_frame(
     return kept
 
 
-def _believed_over(later: FilteredSegment, earlier: FilteredSegment, conf: np.ndarray) -> bool:
-    """Whether the detector is surer of ``later``'s detections than of ``earlier``'s in the frames
-    both tracks hold (each needs two detections there; equal confidences keep the earlier)."""
+def _believed_over(later: FilteredSegment, earlier: FilteredSegment, conf: np.ndarray | None) -> bool:
+    """Whether ``later`` holds the frames both tracks hold: it took two detections or more there
+    and ``earlier`` one at most (a track coasting after a hit it missed takes a stray detection
+    of the ball's new flight while the tentative following it waits to confirm: more so at 30
+    frames/s, where a fast ball is blurred and missed more often), or the detector is surer of
+    its detections there (each needs two; equal confidences keep the earlier)."""
     first, last = int(later.frame[0]), int(earlier.frame[-1])
 
-    def confidences(segment: FilteredSegment) -> np.ndarray:
+    def taken(segment: FilteredSegment) -> np.ndarray:
         inside = (segment.frame >= first) & (segment.frame <= last) & (segment.association >= 0)
-        return conf[segment.association[inside]]
+        return segment.association[inside]
 
-    mine, theirs = confidences(later), confidences(earlier)
-    return mine.size >= 2 and theirs.size >= 2 and float(np.mean(mine)) > float(np.mean(theirs))
+    mine, theirs = taken(later), taken(earlier)
+    if mine.size < 2:
+        return False
+    if theirs.size < 2:
+        return True
+    return conf is not None and float(np.mean(conf[mine])) > float(np.mean(conf[theirs]))
 
 
 def _slice(segment: FilteredSegment, start: int, stop: int) -> FilteredSegment:
