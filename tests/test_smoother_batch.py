@@ -442,6 +442,19 @@ def test_depths_dropped_one_by_one_after_a_hit_before_a_wall_are_relaunched_thro
     assert front  # the bounce at 3.40 s, which two hits stood in for
 
 
+def test_a_track_that_took_one_stray_detection_gives_the_shared_frames_to_the_next() -> None:
+    """Rally 1 with the sensor's depth dropout: the filter track of frames 244-257 took the
+    detection of frame 257 while the tentative that took over at 255 had taken 255 and 256.  The
+    shared frames go to the tentative and the two tracks, end to end, are joined across a hit
+    into one (the later one used to start at 258, on its own: 16.6 cm ADE over the rally)."""
+    from fmograph.metrics import ade
+
+    shot, detections, _ = simulated_case("rally", 1, NoiseParams(depth_dropout="sensor"))
+    track = smooth_batch(detections, shot.scene)
+    assert ade(track, shot_truth(shot)) < 0.1
+    assert np.unique(track.track_id).size == 1
+
+
 def test_a_head_relaunched_from_its_depths_stops_at_the_next_hit() -> None:
     """Rally 3: the track's head is 2-4 m too far for its first 12 frames against the depths there,
     and a hit follows at frame 45.  The flight fitted to the head's own depth points must run to
