@@ -266,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"Medians over {args.seeds} seeds per scenario (python bench/bench_batch.py --seeds {args.seeds}"
         + (f" --depth-dropout {args.depth_dropout}" if args.depth_dropout != "uniform" else "")
+        + (f" --fps {args.fps:g}" if args.fps != 60.0 else "")
         + ")\n"
     )
     print(table)

@@ -12,7 +12,13 @@ scored in its own pixels.  Per camera and mode (batch, online lagged 0.5 s):
 * held out: every second a ``--gap`` s window of detections is removed (two runs, the windows
   at phase 0 and 0.5 s), the rest smoothed, and each held-out detection compared with the row
   the track filled at its frame, projected into the image through the lens distortion: median
-  and p90 pixel error, the share within 10 px, and the held-out detections without a filled row.
+  and p90 pixel error, the share within 10 px, and the held-out detections without a filled row;
+* range, coarsely: each observed row of the whole recording's track against the point the other
+  five cameras triangulate for its detection (:func:`fmograph.real2d.triangulate_others`; their
+  rays meet within 0.03–0.7 m, against the metres a depthless track can be off along its ray):
+  the rows with such a reference, their median relative range error |r − r_ref| / r_ref from
+  this camera's centre; and how many ``not_ballistic`` detections the others see as well (the
+  ball's, then, not a still false positive).
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ import numpy as np
 from fmograph.api import smooth
 from fmograph.camera import image_pixels
 from fmograph.model import Detections, Scene, Track
-from fmograph.real2d import load_multicam_2d
+from fmograph.real2d import load_multicam_2d, triangulate_others
 
 DEFAULT_FOLDER = Path(__file__).resolve().parents[1].parent / "shared/data/real/mcf4ball_tennis_multicam_2d"
 MODES = ("batch", "online")
@@ -50,14 +56,34 @@ def held_out_errors(track: Track, scene: Scene, held: Detections) -> tuple[np.nd
     return np.linalg.norm(points - seen, axis=1), int(np.sum(~found))
 
 
+def range_errors(track: Track, scene: Scene, detections: Detections, reference: np.ndarray) -> np.ndarray:
+    """Relative range error from the camera of each observed row whose detection (the accepted
+    one of its frame) has a triangulated reference."""
+    accepted = np.flatnonzero(track.verdicts.accepted)
+    observed = np.flatnonzero(track.status == "observed")
+    row_of_frame = dict(zip(track.frame[observed].tolist(), observed.tolist(), strict=True))
+    pairs = [(row_of_frame[f], i) for i, f in zip(accepted, detections.frame[accepted].tolist(), strict=True)
+             if f in row_of_frame and np.isfinite(reference[i, 0])]  # fmt: skip
+    if not pairs:
+        return np.zeros(0)
+    rows, index = (np.array(column) for column in zip(*pairs, strict=True))
+    truth = np.linalg.norm(reference[index] - scene.translation, axis=1)
+    estimate = np.linalg.norm(track.position[rows] - scene.translation, axis=1)
+    return np.abs(estimate - truth) / truth
+
+
 def run_camera(job: tuple[str, int, str, float]) -> dict[str, object]:
     folder, camera_id, mode, gap = job
-    (recording,) = load_multicam_2d(folder, (camera_id,))
+    recordings = load_multicam_2d(folder)
+    (recording,) = [r for r in recordings if r.camera_id == camera_id]
     scene, detections = recording.scene, recording.detections
+    reference = triangulate_others(recordings, camera_id)
     start = time.perf_counter()
     whole = smooth(detections, scene, mode=mode)
     seconds = time.perf_counter() - start
     counts = whole.verdicts.counts() if whole.verdicts is not None else {}
+    ranged = range_errors(whole, scene, detections, reference)
+    hovering_seen = int(np.sum((whole.verdicts.reason == "not_ballistic") & np.isfinite(reference[:, 0])))
     errors, unfilled, held_total = [], 0, 0
     for phase in PHASES:
         hidden = ((np.asarray(detections.t) - phase) % 1.0) < gap
@@ -82,6 +108,9 @@ def run_camera(job: tuple[str, int, str, float]) -> dict[str, object]:
         "median": float(np.median(error)) if error.size else float("nan"),
         "p90": float(np.percentile(error, 90)) if error.size else float("nan"),
         "near": float(np.mean(error < NEAR_PX)) if error.size else float("nan"),
+        "ranged": ranged.size,
+        "range_error": float(np.median(ranged)) if ranged.size else float("nan"),
+        "hovering_seen": hovering_seen,
     }
 
 
@@ -104,9 +133,10 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(
         "| camera | mode | detections | tracks | rows | accepted | not_ballistic | other rejected "
-        f"| held out | unfilled | px median | px p90 | ≤{NEAR_PX:.0f} px | s (whole) |"
+        f"| held out | unfilled | px median | px p90 | ≤{NEAR_PX:.0f} px | ranged | range err | "
+        "not_ballistic seen by others | s (whole) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         counts = dict(r["counts"])
         accepted = counts.pop("accepted", 0)
@@ -114,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"| {r['camera']} | {r['mode']} | {r['detections']} | {r['tracks']} | {r['rows']} | {accepted} "
             f"| {hovering} | {sum(counts.values())} | {r['held']} | {r['unfilled']} | {r['median']:.1f} "
-            f"| {r['p90']:.1f} | {r['near']:.2f} | {r['seconds']:.1f} |"
+            f"| {r['p90']:.1f} | {r['near']:.2f} | {r['ranged']} | {r['range_error']:.2f} "
+            f"| {r['hovering_seen']} | {r['seconds']:.1f} |"
         )
     return 0
 

@@ -15,9 +15,12 @@ the :class:`Scene` (its calibration, the court's ground plane, gravity, a tennis
   Cameras 3–5 were calibrated against a tag on the other half of the court; as in mcf4ball's own
   ``test_estimate_bag.py`` they are brought into cameras 0–2's frame by a half turn about z and
   12.8 m along y.  The world's z is up, the ground z = 0.
-* There is no 3D ground truth, and the six calibrations disagree with each other by 50–100 px
-  when one camera's detections are triangulated into another, so the recording is scored in
-  each camera's own pixels: detections held out and filled (``bench/bench_mcf4ball.py``).
+* There is no 3D ground truth.  The six calibrations disagree with each other by 30–80 px
+  (median) when the other cameras' detections are triangulated into one, so each camera is
+  scored in its own pixels (detections held out and filled, ``bench/bench_mcf4ball.py``), and
+  its range only coarsely: :func:`triangulate_others` puts a camera's detection where the other
+  cameras' rays of the same moment meet (their rays pass within 0.03–0.7 m of each other, median
+  per pair, against the metres a depthless track can be off along its ray).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fmograph.camera import undistort_pixels, unproject
 from fmograph.errors import InputError
 from fmograph.io.csvtable import display_name, parse_csv_table, read_text
 from fmograph.model import Ball, Camera, Detections, Plane, Scene
@@ -51,6 +55,8 @@ class CameraRecording:
     camera_id: int
     scene: Scene
     detections: Detections
+    start_time: float = 0.0
+    """Unix time (s) of the recording's t = 0, its first row: the clock the cameras share."""
 
 
 def read_calibration(path: str | os.PathLike[str], camera_id: int, fps: float) -> Scene:
@@ -112,5 +118,61 @@ def load_multicam_2d(
         calibration = root / "camera_calibration_data" / f"camera_param{camera_id + 1}_mar13.json"
         scene = read_calibration(calibration, camera_id, 1.0 / period)
         detections = Detections.from_arrays(frame, u[rows], v[rows], fps=1.0 / period, t=t)
-        out.append(CameraRecording(f"camera{camera_id}", camera_id, scene, detections))
+        start = float(unix_time[rows[0]])
+        out.append(CameraRecording(f"camera{camera_id}", camera_id, scene, detections, start_time=start))
     return tuple(out)
+
+
+TRIANGULATION_MISS = 0.5
+"""m: the farthest any ray may pass from the point triangulated from it, or the moment's
+detections are taken to be of different things (a false positive in one of the cameras)."""
+
+
+def world_rays(recording: CameraRecording) -> np.ndarray:
+    """(N, 3) unit world directions from the camera centre through each detection (lens undone)."""
+    scene, detections = recording.scene, recording.detections
+    u, v = undistort_pixels(scene.camera, detections.u, detections.v)
+    direction = unproject(scene, u, v, np.ones(len(detections))) - scene.translation
+    return direction / np.linalg.norm(direction, axis=1, keepdims=True)
+
+
+def triangulate_others(
+    recordings: tuple[CameraRecording, ...], camera_id: int, max_miss: float = TRIANGULATION_MISS
+) -> np.ndarray:
+    """(N, 3): for each detection of camera ``camera_id``, the point where the *other* cameras'
+    rays of that moment meet (least squares): each camera with exactly one detection within half
+    its frame period of the detection's unix time counts, at least two must, and none of their
+    rays may pass farther than ``max_miss`` from the point; NaN rows elsewhere.  A reference for
+    the camera's range that owes nothing to its own detections."""
+    (target,) = [r for r in recordings if r.camera_id == camera_id]
+    when = target.start_time + np.asarray(target.detections.t, float)
+    count = when.size
+    normal = np.zeros((count, 3, 3))
+    rhs = np.zeros((count, 3))
+    used: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    for other in recordings:
+        if other.camera_id == camera_id or len(other.detections) == 0:
+            continue
+        times = other.start_time + np.asarray(other.detections.t, float)
+        order = np.argsort(times, kind="stable")
+        times = times[order]
+        half = 0.5 / other.scene.camera.fps
+        first = np.searchsorted(times, when - half, side="left")
+        last = np.searchsorted(times, when + half, side="right")
+        single = (last - first) == 1
+        direction = world_rays(other)[order[np.minimum(first, times.size - 1)]]
+        projector = np.eye(3) - direction[:, :, None] * direction[:, None, :]
+        normal[single] += projector[single]
+        rhs[single] += projector[single] @ other.scene.translation
+        used.append((single, direction, other.scene.translation))
+    seen = sum((single.astype(int) for single, _, _ in used), np.zeros(count, dtype=int))
+    point = np.full((count, 3), np.nan)
+    solvable = seen >= 2
+    solvable[solvable] = np.abs(np.linalg.det(normal[solvable])) > 1e-12
+    point[solvable] = np.linalg.solve(normal[solvable], rhs[solvable][:, :, None])[:, :, 0]
+    for single, direction, centre in used:
+        offset = point - centre
+        along = np.sum(offset * direction, axis=1, keepdims=True)
+        miss = np.linalg.norm(offset - along * direction, axis=1)
+        point[single & solvable & ~(miss <= max_miss)] = np.nan
+    return point

@@ -336,7 +336,7 @@ def one_ball_per_frame(
     for segment in sorted(segments, key=lambda s: int(s.frame[0])):
         if kept and segment.frame[0] <= kept[-1].frame[-1]:
             previous = kept[-1]
-            if _believed_over(segment, previous, conf):
+            if _later_holds_overlap(segment, previous, conf):
                 stop = int(np.searchsorted(previous.frame, segment.frame[0]))
                 if stop >= 2:
                     kept[-1] = _slice(previous, 0, stop)
@@ -352,12 +352,11 @@ def one_ball_per_frame(
     return kept
 
 
-def _believed_over(later: FilteredSegment, earlier: FilteredSegment, conf: np.ndarray | None) -> bool:
+def _later_holds_overlap(later: FilteredSegment, earlier: FilteredSegment, conf: np.ndarray | None) -> bool:
     """Whether ``later`` holds the frames both tracks hold: it took two detections or more there
-    and ``earlier`` one at most (a track coasting after a hit it missed takes a stray detection
-    of the ball's new flight while the tentative following it waits to confirm: more so at 30
-    frames/s, where a fast ball is blurred and missed more often), or the detector is surer of
-    its detections there (each needs two; equal confidences keep the earlier)."""
+    and ``earlier`` one at most (a track coasting on after a hit it missed takes a stray detection
+    of the ball's new flight while the tentative following that flight waits to confirm), or the
+    detector is surer of its detections there (each needs two; equal confidences keep the earlier)."""
     first, last = int(later.frame[0]), int(earlier.frame[-1])
 
     def taken(segment: FilteredSegment) -> np.ndarray:

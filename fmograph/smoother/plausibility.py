@@ -7,7 +7,9 @@ logo, a ball lying on a ledge) followed for a second becomes such a track: the w
 acceleration of the motion model absorbs gravity frame by frame (its cost grows only as
 g²·T/q), and without depth the ray lets the track sit anywhere, so it looks like a ball at rest
 in mid-air.  Real YOLO detections (mcf4ball's tennis recording, ``bench/bench_mcf4ball.py``)
-made several such tracks, up to 5 s long.  A ball resting on or rolling along a scene plane is
+made several such tracks, up to 5 s long, though of the ball itself: without depth or boxes its
+solve had drawn it to the lens, where a flight's velocity changes cost the process noise little
+(the other cameras see it 25–33 m away).  A ball resting on or rolling along a scene plane is
 physical and is not flagged.
 """
 
