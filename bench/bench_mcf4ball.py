@@ -17,8 +17,10 @@ scored in its own pixels.  Per camera and mode (batch, online lagged 0.5 s):
   five cameras triangulate for its detection (:func:`fmograph.real2d.triangulate_others`; their
   rays meet within 0.03–0.7 m, against the metres a depthless track can be off along its ray):
   the rows with such a reference, their median relative range error |r − r_ref| / r_ref from
-  this camera's centre; and how many ``not_ballistic`` detections the others see as well (the
-  ball's, then, not a still false positive).
+  this camera's centre and the median of |r − r_ref| in the row's σ along its ray (≈ 0.67 for
+  an honest covariance, more here: the reference's own ≈ 0.5 m adds to it); and how many
+  ``not_ballistic`` detections the others see as well (the ball's, then, not a still false
+  positive).
 """
 
 from __future__ import annotations
@@ -56,20 +58,26 @@ def held_out_errors(track: Track, scene: Scene, held: Detections) -> tuple[np.nd
     return np.linalg.norm(points - seen, axis=1), int(np.sum(~found))
 
 
-def range_errors(track: Track, scene: Scene, detections: Detections, reference: np.ndarray) -> np.ndarray:
+def range_errors(
+    track: Track, scene: Scene, detections: Detections, reference: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Relative range error from the camera of each observed row whose detection (the accepted
-    one of its frame) has a triangulated reference."""
+    one of its frame) has a triangulated reference, and that error in the row's own σ along its
+    ray (how honest the covariance is about the range)."""
     accepted = np.flatnonzero(track.verdicts.accepted)
     observed = np.flatnonzero(track.status == "observed")
     row_of_frame = dict(zip(track.frame[observed].tolist(), observed.tolist(), strict=True))
     pairs = [(row_of_frame[f], i) for i, f in zip(accepted, detections.frame[accepted].tolist(), strict=True)
              if f in row_of_frame and np.isfinite(reference[i, 0])]  # fmt: skip
     if not pairs:
-        return np.zeros(0)
+        return np.zeros(0), np.zeros(0)
     rows, index = (np.array(column) for column in zip(*pairs, strict=True))
     truth = np.linalg.norm(reference[index] - scene.translation, axis=1)
-    estimate = np.linalg.norm(track.position[rows] - scene.translation, axis=1)
-    return np.abs(estimate - truth) / truth
+    offset = track.position[rows] - scene.translation
+    estimate = np.linalg.norm(offset, axis=1)
+    ray = offset / estimate[:, None]
+    sigma = np.sqrt(np.einsum("ni,nij,nj->n", ray, track.covariance[rows, :3, :3], ray))
+    return np.abs(estimate - truth) / truth, np.abs(estimate - truth) / sigma
 
 
 def run_camera(job: tuple[str, int, str, float]) -> dict[str, object]:
@@ -82,7 +90,7 @@ def run_camera(job: tuple[str, int, str, float]) -> dict[str, object]:
     whole = smooth(detections, scene, mode=mode)
     seconds = time.perf_counter() - start
     counts = whole.verdicts.counts() if whole.verdicts is not None else {}
-    ranged = range_errors(whole, scene, detections, reference)
+    ranged, range_sigmas = range_errors(whole, scene, detections, reference)
     hovering_seen = int(np.sum((whole.verdicts.reason == "not_ballistic") & np.isfinite(reference[:, 0])))
     errors, unfilled, held_total = [], 0, 0
     for phase in PHASES:
@@ -110,6 +118,7 @@ def run_camera(job: tuple[str, int, str, float]) -> dict[str, object]:
         "near": float(np.mean(error < NEAR_PX)) if error.size else float("nan"),
         "ranged": ranged.size,
         "range_error": float(np.median(ranged)) if ranged.size else float("nan"),
+        "range_sigmas": float(np.median(range_sigmas)) if ranged.size else float("nan"),
         "hovering_seen": hovering_seen,
     }
 
@@ -133,10 +142,10 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(
         "| camera | mode | detections | tracks | rows | accepted | not_ballistic | other rejected "
-        f"| held out | unfilled | px median | px p90 | ≤{NEAR_PX:.0f} px | ranged | range err | "
-        "not_ballistic seen by others | s (whole) |"
+        f"| held out | unfilled | px median | px p90 | ≤{NEAR_PX:.0f} px | ranged | range err | range err/σ "
+        "| not_ballistic seen by others | s (whole) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         counts = dict(r["counts"])
         accepted = counts.pop("accepted", 0)
@@ -145,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
             f"| {r['camera']} | {r['mode']} | {r['detections']} | {r['tracks']} | {r['rows']} | {accepted} "
             f"| {hovering} | {sum(counts.values())} | {r['held']} | {r['unfilled']} | {r['median']:.1f} "
             f"| {r['p90']:.1f} | {r['near']:.2f} | {r['ranged']} | {r['range_error']:.2f} "
-            f"| {r['hovering_seen']} | {r['seconds']:.1f} |"
+            f"| {r['range_sigmas']:.1f} | {r['hovering_seen']} | {r['seconds']:.1f} |"
         )
     return 0
 
