@@ -80,12 +80,10 @@ def range_errors(
     return np.abs(estimate - truth) / truth, np.abs(estimate - truth) / sigma
 
 
-def run_camera(job: tuple[str, int, str, float]) -> dict[str, object]:
-    folder, camera_id, mode, gap = job
-    recordings = load_multicam_2d(folder)
-    (recording,) = [r for r in recordings if r.camera_id == camera_id]
+def run_camera(job: tuple[str, int, str, float, np.ndarray]) -> dict[str, object]:
+    folder, camera_id, mode, gap, reference = job
+    (recording,) = load_multicam_2d(folder, (camera_id,))
     scene, detections = recording.scene, recording.detections
-    reference = triangulate_others(recordings, camera_id)
     start = time.perf_counter()
     whole = smooth(detections, scene, mode=mode)
     seconds = time.perf_counter() - start
@@ -134,7 +132,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"skipped: no mcf4ball recording at {args.folder}")
         return 0
     cameras = [int(c) for c in args.cameras.split(",") if c.strip()]
-    jobs = [(args.folder, camera, mode, args.gap) for camera in cameras for mode in MODES]
+    # The other cameras' points for each camera's detections, once (both modes are scored on them).
+    recordings = load_multicam_2d(args.folder)
+    references = {camera: triangulate_others(recordings, camera) for camera in cameras}
+    jobs = [(args.folder, camera, mode, args.gap, references[camera]) for camera in cameras for mode in MODES]
     with ProcessPoolExecutor(args.workers) as pool:
         results = list(pool.map(run_camera, jobs))
     command = f"python bench/bench_mcf4ball.py --gap {args.gap}"

@@ -149,6 +149,7 @@ def triangulate_others(
     count = when.size
     normal = np.zeros((count, 3, 3))
     rhs = np.zeros((count, 3))
+    seen = np.zeros(count, dtype=int)
     used: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for other in recordings:
         if other.camera_id == camera_id or len(other.detections) == 0:
@@ -164,8 +165,8 @@ def triangulate_others(
         projector = np.eye(3) - direction[:, :, None] * direction[:, None, :]
         normal[single] += projector[single]
         rhs[single] += projector[single] @ other.scene.translation
+        seen += single
         used.append((single, direction, other.scene.translation))
-    seen = sum((single.astype(int) for single, _, _ in used), np.zeros(count, dtype=int))
     point = np.full((count, 3), np.nan)
     solvable = seen >= 2
     solvable[solvable] = np.abs(np.linalg.det(normal[solvable])) > 1e-12
