@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import numpy as np
 import pytest
 
 from fmograph.camera import project
 from fmograph.sim.scenarios import make_scenario
 from fmograph.smoother.batch import scene_surfaces
-from fmograph.smoother.contacts import anchored_velocity, bounce_matrix, contact_hypotheses
+from fmograph.smoother.contacts import (
+    CONTACT_MAX_CHI2_PER_DOF,
+    anchored_velocity,
+    bounce_matrix,
+    contact_hypotheses,
+)
 from fmograph.smoother.setup import pinhole_rig
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
@@ -88,3 +95,46 @@ def test_contact_hypotheses_find_the_front_wall_contact_from_pixels_alone() -> N
     # The velocity into the wall is the flight's (the speed to 10 %).
     speed_in = np.linalg.norm(front.velocity_before)
     assert abs(np.linalg.norm(matches[0].velocity_in) - speed_in) < 0.1 * speed_in
+
+
+def test_a_contact_followed_closely_by_another_is_found_on_the_short_window() -> None:
+    """Rally 1: the ball hits the front wall and the left wall 5 frames later.  An anchored fit
+    over eight measurements after the front-wall contact reaches past the side-wall bounce and
+    fits no single bounce; the short window finds it (noise-free pixels, no depth), ranked after
+    every contact the long window explains."""
+    shot = make_scenario("rally", 1)
+    scene = shot.scene
+    surfaces = scene_surfaces(scene)
+    front_index = surfaces.names.index("front")
+    events = shot.flight.events
+    close = 6 / scene.camera.fps
+    front = next(
+        e for e, following in pairwise(events)
+        if e.plane == "front" and following.plane == "left" and following.t - e.t < close
+    )  # fmt: skip
+    frames = np.flatnonzero(shot.in_view)
+    u, v, _ = project(scene, shot.flight.position[frames])
+    hypotheses = contact_hypotheses(
+        pinhole_rig(scene),
+        surfaces,
+        np.asarray(scene.gravity),
+        shot.flight.t,
+        frames,
+        np.column_stack([u, v]),
+        np.full(frames.size, 0.5),
+        scene.ball.drag_per_metre,
+    )
+    matches = [
+        h
+        for h in hypotheses
+        if h.plane == front_index
+        and h.chi2_per_dof <= CONTACT_MAX_CHI2_PER_DOF
+        and abs(h.time - front.t) <= 1 / scene.camera.fps
+        and np.linalg.norm(h.position - front.position) < 0.25
+    ]
+    assert matches and all(h.short_window for h in matches)
+    ranks = [h.rank() for h in hypotheses]
+    assert ranks == sorted(ranks)
+    first_short = next(i for i, h in enumerate(hypotheses) if h.short_window)
+    assert not any(h.short_window for h in hypotheses[:first_short])
+    assert all(h.short_window or h.chi2_per_dof > CONTACT_MAX_CHI2_PER_DOF for h in hypotheses[first_short:])

@@ -12,7 +12,12 @@ from factors.measurement import pixel_depth_residual
 from fmograph.camera import centre_depth_from_surface, unproject
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Scene, Track
 from fmograph.smoother.box_size import destreaked_diameter, pixel_velocity, streak_exposure
-from fmograph.smoother.contacts import CONTACT_HALF_WINDOW, ContactHypothesis, contact_hypotheses
+from fmograph.smoother.contacts import (
+    CONTACT_HALF_WINDOW,
+    CONTACT_MAX_CHI2_PER_DOF,
+    ContactHypothesis,
+    contact_hypotheses,
+)
 from fmograph.smoother.continuation import attach_unranged_heads
 from fmograph.smoother.filter import (
     NO_PLANE,
@@ -1103,7 +1108,6 @@ def _robust_pass(
 
 CONTACT_STARTS = 4
 """Contact hypotheses a depth-poor segment is solved from (the best, CONTACT_SEPARATION apart)."""
-CONTACT_MAX_CHI2_PER_DOF = 4.0
 CONTACT_SEPARATION = 4
 CONTACT_REFINED = 4
 """Of those solutions, how many best-scoring ones get their bounces shifted (``_shifted_bounces``)."""

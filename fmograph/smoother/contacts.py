@@ -28,12 +28,25 @@ from fmograph.smoother.filter import Surfaces
 
 CONTACT_HALF_WINDOW = 8
 """Measurements on each side of a contact that the anchored fit uses (at most)."""
+CONTACT_MAX_CHI2_PER_DOF = 4.0
+"""A hypothesis whose anchored fit explains its pixels worse than this is not a contact."""
+CONTACT_SHORT_HALF_WINDOW = 4
+"""…and where the CONTACT_HALF_WINDOW fit fails that, a fit on this many measurements each side
+stands in: a rally's contacts come in quick succession (the front wall and then a side wall five
+frames later, a bounce and then the racquet), and a window that reaches the next contact fits
+no single bounce (rendered rally 1: its front-wall bounce after a depthless hit fitted at 26.6
+per degree of freedom, the track 2.4 m short and bouncing on the side wall instead).  Only as a
+fallback: preferring whichever fits better changed contacts the long window places well, and
+moved 4 of 120 noise-model runs, 3 of them worse."""
 CONTACT_WINDOW_SECONDS = 0.2
 """…and no further from the contact in time than this: the bounce law holds for one contact."""
 MIN_SIDE_MEASUREMENTS = 3
 MIN_APPROACH_SPEED = 0.5
 """m/s towards the plane before the contact: a slower one is a graze, not a bounce."""
 MAX_CONTACT_RANGE = 40.0
+OUTSIDE_COURT_TOLERANCE = 0.1
+"""m a contact may lie beyond another plane (pixel noise at a corner); further out, under the
+floor or through a side wall, the ball cannot touch the plane there."""
 MIN_CONTACT_RANGE = 0.3
 REWEIGHT_ITERATIONS = 3
 
@@ -50,6 +63,13 @@ class ContactHypothesis:
     velocity_in: np.ndarray
     velocity_out: np.ndarray
     chi2_per_dof: float
+    short_window: bool = False
+    """Fitted on CONTACT_SHORT_HALF_WINDOW measurements each side (the long window failed)."""
+
+    def rank(self) -> tuple[bool, bool, float]:
+        """Sort key, best first: the plausible before the rest, long windows before short ones
+        (a short window fits more readily, and a spurious one must not crowd out a long one)."""
+        return (self.chi2_per_dof > CONTACT_MAX_CHI2_PER_DOF, self.short_window, self.chi2_per_dof)
 
 
 def bounce_matrix(normal: np.ndarray, restitution: float, friction: float) -> np.ndarray:
@@ -152,6 +172,17 @@ def anchored_fits(
     return velocity, np.where(behind | ~fixed, np.inf, chi2)
 
 
+def _in_court(surfaces: Surfaces, points: np.ndarray, touched: int) -> np.ndarray:
+    """(n,) whether each point is on the court side of every plane but ``touched`` (beside a
+    surface with edges, its level does not bound the court)."""
+    inside = np.ones(len(points), bool)
+    for index, plane in enumerate(surfaces.planes):
+        if index != touched:
+            beyond = points @ plane.normal < plane.offset - OUTSIDE_COURT_TOLERANCE
+            inside &= ~(beyond & plane.over(points))
+    return inside
+
+
 def _ray_constraints(rig: PinholeRig, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World-frame rows (n, 3) ``c_u``, ``c_v`` with ``c·(p − t_cam) = 0`` when p projects to uv."""
     rotation = np.asarray(rig.rotation)
@@ -200,6 +231,7 @@ def contact_hypotheses(
     valid &= np.abs(tau) <= CONTACT_WINDOW_SECONDS
     after = np.zeros(columns.shape, bool)
     after[:, CONTACT_HALF_WINDOW:] = True
+    near = np.abs(np.arange(2 * CONTACT_HALF_WINDOW) - CONTACT_HALF_WINDOW + 0.5) < CONTACT_SHORT_HALF_WINDOW
     origin = np.asarray(rig.translation)
     rays = (
         np.column_stack(
@@ -209,6 +241,7 @@ def contact_hypotheses(
     )
     best = np.full(index.size, np.inf)
     best_plane = np.full(index.size, -1)
+    best_short = np.ones(index.size, bool)
     best_contact, best_velocity = np.zeros((index.size, 3)), np.zeros((index.size, 3))
     bounces = []
     for plane_index, plane in enumerate(surfaces.planes):
@@ -224,28 +257,36 @@ def contact_hypotheses(
         if rows.size == 0:
             continue
         contact = origin + reach[rows, None] * rays[rows]
-        # A surface with edges (a table) is touched only inside its extent.
-        inside = plane.covers(contact)
+        # A surface with edges (a table) is touched only inside its extent, and a contact lies on
+        # the court side of every other plane.
+        inside = plane.covers(contact) & _in_court(surfaces, contact, plane_index)
         rows, contact = rows[inside], contact[inside]
         if rows.size == 0:
             continue
-        velocity, chi2 = anchored_fits(
-            rig,
-            contact,
-            tau[rows],
-            uv[columns[rows]],
-            pixel_sigma[columns[rows]],
-            valid[rows],
-            after[rows],
-            bounce,
-            gravity,
-            drag,
+        per_dof, velocity = np.full(rows.size, np.inf), np.zeros((rows.size, 3))
+        short = np.zeros(rows.size, bool)
+        for window in (valid, valid & near):
+            slot = np.flatnonzero(per_dof > CONTACT_MAX_CHI2_PER_DOF)
+            refit = rows[slot]
+            fitted, chi2 = anchored_fits(
+                rig, origin + reach[refit, None] * rays[refit], tau[refit], uv[columns[refit]],
+                pixel_sigma[columns[refit]], window[refit], after[refit], bounce, gravity, drag,
+            )  # fmt: skip
+            dof = 2 * np.sum(window[refit], axis=1) - 3
+            fit = np.where(fitted @ plane.normal < -MIN_APPROACH_SPEED, chi2 / np.maximum(dof, 1), np.inf)
+            # A short window stands in only where it explains the pixels.
+            improved = (fit < per_dof[slot]) & ((window is valid) | (fit <= CONTACT_MAX_CHI2_PER_DOF))
+            per_dof[slot[improved]], velocity[slot[improved]] = fit[improved], fitted[improved]
+            short[slot[improved]] = window is not valid
+        # Compared as ``ContactHypothesis.rank`` compares them.
+        plausible = per_dof <= CONTACT_MAX_CHI2_PER_DOF
+        best_plausible = best[rows] <= CONTACT_MAX_CHI2_PER_DOF
+        better = (plausible > best_plausible) | (
+            (plausible == best_plausible)
+            & ((short < best_short[rows]) | ((short == best_short[rows]) & (per_dof < best[rows])))
         )
-        dof = 2 * np.sum(valid[rows], axis=1) - 3
-        per_dof = np.where(velocity @ plane.normal < -MIN_APPROACH_SPEED, chi2 / np.maximum(dof, 1), np.inf)
-        better = per_dof < best[rows]
         chosen = rows[better]
-        best[chosen], best_plane[chosen] = per_dof[better], plane_index
+        best[chosen], best_plane[chosen], best_short[chosen] = per_dof[better], plane_index, short[better]
         best_contact[chosen], best_velocity[chosen] = contact[better], velocity[better]
     found = [
         ContactHypothesis(
@@ -256,7 +297,8 @@ def contact_hypotheses(
             best_velocity[c],
             bounces[best_plane[c]] @ best_velocity[c],
             float(best[c]),
+            bool(best_short[c]),
         )
         for c in np.flatnonzero(np.isfinite(best))
     ]
-    return sorted(found, key=lambda h: h.chi2_per_dof)
+    return sorted(found, key=ContactHypothesis.rank)
