@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from itertools import pairwise
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -138,3 +139,22 @@ def test_a_contact_followed_closely_by_another_is_found_on_the_short_window() ->
     first_short = next(i for i, h in enumerate(hypotheses) if h.short_window)
     assert not any(h.short_window for h in hypotheses[:first_short])
     assert all(h.short_window or h.chi2_per_dof > CONTACT_MAX_CHI2_PER_DOF for h in hypotheses[first_short:])
+
+
+
+def test_a_hit_standing_in_for_a_wall_bounce_is_re_solved_through_the_contact(tmp_path: Path) -> None:
+    """Rendered scenario 2 seed 1 (a drive into the front wall, the classical detector's boxes, a
+    quarter of the ball's rows with a depth): the track passed within 30 cm of the wall with a
+    free velocity change 0.7 m short of it instead of the bounce, and the contact hypothesis there
+    counted as met.  With the hit beside it, the contact is tried: the track bounces on the wall."""
+    from fmograph.pipeline import track_recording
+    from fmograph.sim.render import render_recording
+
+    shot = make_scenario("2", 1, resolution="720p")
+    render_recording(shot, tmp_path / "rec", seed=1)
+    track = track_recording(tmp_path / "rec", scene=shot.scene).track
+    true_front = next(e.t for e in shot.flight.events if e.plane == "front")
+    frame = 1 / shot.scene.camera.fps
+    near = [b for b in track.bounces if abs(b.t - true_front) < 4 * frame]
+    assert [b.plane for b in near] == ["front"], near
+    assert abs(near[0].t - true_front) < frame

@@ -1197,7 +1197,14 @@ def _repair_by_contacts(
             break
         k = hypothesis.state
         plane = ctx.surfaces.planes[hypothesis.plane]
-        if abs(float(solution.states[k, :3] @ plane.normal) - plane.offset) < CONTACT_MISS:
+        # Near the plane with a hit beside is not touching it: the hit may stand in for the bounce
+        # (rendered scenario 2 seed 1: a hit 0.7 m short of the front wall, 22.3 → 9.6 cm).  Without
+        # a hit, retrying a contact the track bounces a frame off helped the noise model (sensor
+        # dropout: 8 of 120 runs better, 3 worse) but took two of 22 rendered clips into worse basins
+        # (scenario 1 seed 0: 6.9 → 20.1 cm) for two better.
+        beside = solution.kinds[max(0, k - CONTACT_SEPARATION) : k + CONTACT_SEPARATION + 1]
+        hit_beside = bool(np.any(beside == HIT))
+        if abs(float(solution.states[k, :3] @ plane.normal) - plane.offset) < CONTACT_MISS and not hit_beside:
             touched.append((k, hypothesis.plane))
             continue
         ranged = np.count_nonzero(np.abs(depth_state - k) <= CONTACT_HALF_WINDOW) >= CONTACT_MAX_NEAR_DEPTHS
