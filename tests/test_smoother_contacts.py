@@ -158,3 +158,59 @@ def test_a_hit_standing_in_for_a_wall_bounce_is_re_solved_through_the_contact(tm
     near = [b for b in track.bounces if abs(b.t - true_front) < 4 * frame]
     assert [b.plane for b in near] == ["front"], near
     assert abs(near[0].t - true_front) < frame
+
+
+def _table_tennis_flight(
+    start: np.ndarray, velocity: np.ndarray, rate: float = 180.0, duration: float = 0.7
+) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    """Samples (t, positions) of a table-tennis ball served down the table (gravity, drag, bounces
+    on the table with its restitution and a 10 % tangential loss) and its bounce times."""
+    from fmograph.real import TABLE_LENGTH, TABLE_RESTITUTION, TABLE_TENNIS_BALL, TABLE_WIDTH
+
+    radius, drag, step = TABLE_TENNIS_BALL.radius, 0.1, 1e-4
+    p, v = start.astype(float), velocity.astype(float)
+    samples, bounces = [], []
+    for index in range(int(round(duration / step)) + 1):
+        t = index * step
+        if index % int(round(1.0 / (rate * step))) == 0:
+            samples.append((t, *p))
+        v = v + step * (GRAVITY - drag * np.linalg.norm(v) * v)
+        p = p + step * v
+        on_table = abs(p[0]) < TABLE_WIDTH / 2 and abs(p[1]) < TABLE_LENGTH / 2
+        if p[2] < radius and v[2] < 0 and on_table:
+            v[2] *= -TABLE_RESTITUTION
+            v[:2] *= 0.9
+            bounces.append(t)
+    table = np.array(samples)
+    return table[:, 0], table[:, 1:], bounces
+
+
+@pytest.mark.parametrize("seed", [1, 7])
+def test_a_depthless_table_bounce_is_not_crowded_out_by_the_floor_beyond(seed: int) -> None:
+    """A served table-tennis ball filmed without depth from behind the table (``fmograph.real``'s
+    camera): the pixel ray at its bounce meets the table and, beyond it, the floor, and a contact
+    on either fits the pixels around it (the far one faster).  With only the better-fitting plane
+    hypothesised per time the floor crowded the table out and the track flew on without a bounce,
+    metres off (seeds 1 and 7: 157 and 115 cm); with both, the track bounces on the table."""
+    from fmograph.metrics import ade
+    from fmograph.real import RealTrajectory, film, table_scene
+    from fmograph.sim.noise import NoiseParams
+    from fmograph.smoother.batch import smooth_batch
+
+    rng = np.random.default_rng(0)
+    for _ in range(seed + 1):  # the seed-th serve of the same stream of random serves
+        start = np.array([rng.uniform(-0.4, 0.4), -1.3, rng.uniform(0.2, 0.4)])
+        velocity = np.array([rng.uniform(-1, 1), rng.uniform(5, 8), rng.uniform(-0.5, 1.0)])
+    t, position, bounces = _table_tennis_flight(start, velocity)
+    recording = film(
+        RealTrajectory(f"serve {seed}", "", t, position),
+        table_scene(0.0),
+        params=NoiseParams(depth_missing=1.0),
+        seed=seed,
+    )
+    assert not np.any(np.asarray(recording.detections.has_depth) & np.asarray(recording.labels.is_true))
+    track = smooth_batch(recording.detections, recording.scene)
+    assert 100 * ade(track, recording.truth) < 15.0
+    table_bounces = [e.t for e in track.bounces if e.plane == "table"]
+    frame = 1.0 / recording.scene.camera.fps
+    assert any(abs(found - bounces[0]) < frame for found in table_bounces), (table_bounces, bounces)

@@ -1132,7 +1132,10 @@ def _contact_searched(
     for hypothesis in hypotheses:
         if hypothesis.chi2_per_dof > CONTACT_MAX_CHI2_PER_DOF or len(chosen) == CONTACT_STARTS:
             break
-        if all(abs(hypothesis.state - c.state) >= CONTACT_SEPARATION for c in chosen):
+        if all(
+            c.plane != hypothesis.plane or abs(hypothesis.state - c.state) >= CONTACT_SEPARATION
+            for c in chosen
+        ):
             chosen.append(hypothesis)
     whole = (0, len(segment.t) - 1)
     trials = []

@@ -239,16 +239,11 @@ def contact_hypotheses(
         )
         @ np.asarray(rig.rotation).T
     )
-    best = np.full(index.size, np.inf)
-    best_plane = np.full(index.size, -1)
-    best_short = np.ones(index.size, bool)
-    best_contact, best_velocity = np.zeros((index.size, 3)), np.zeros((index.size, 3))
-    bounces = []
+    found: list[ContactHypothesis] = []
     for plane_index, plane in enumerate(surfaces.planes):
         bounce = bounce_matrix(
             plane.normal, float(surfaces.restitution[plane_index]), float(surfaces.friction[plane_index])
         )
-        bounces.append(bounce)
         towards = rays @ plane.normal
         with np.errstate(divide="ignore", invalid="ignore"):
             reach = (plane.offset - float(plane.normal @ origin)) / towards
@@ -278,27 +273,27 @@ def contact_hypotheses(
             improved = (fit < per_dof[slot]) & ((window is valid) | (fit <= CONTACT_MAX_CHI2_PER_DOF))
             per_dof[slot[improved]], velocity[slot[improved]] = fit[improved], fitted[improved]
             short[slot[improved]] = window is not valid
-        # Compared as ``ContactHypothesis.rank`` compares them.
-        plausible = per_dof <= CONTACT_MAX_CHI2_PER_DOF
-        best_plausible = best[rows] <= CONTACT_MAX_CHI2_PER_DOF
-        better = (plausible > best_plausible) | (
-            (plausible == best_plausible)
-            & ((short < best_short[rows]) | ((short == best_short[rows]) & (per_dof < best[rows])))
+        found.extend(
+            ContactHypothesis(
+                int(measured_state[index[c]]),
+                float(time[c]),
+                plane_index,
+                contact[j],
+                velocity[j],
+                bounce @ velocity[j],
+                float(per_dof[j]),
+                bool(short[j]),
+            )
+            for j, c in enumerate(rows.tolist())
+            if np.isfinite(per_dof[j])
         )
-        chosen = rows[better]
-        best[chosen], best_plane[chosen], best_short[chosen] = per_dof[better], plane_index, short[better]
-        best_contact[chosen], best_velocity[chosen] = contact[better], velocity[better]
-    found = [
-        ContactHypothesis(
-            int(measured_state[index[c]]),
-            float(time[c]),
-            int(best_plane[c]),
-            best_contact[c],
-            best_velocity[c],
-            bounces[best_plane[c]] @ best_velocity[c],
-            float(best[c]),
-            bool(best_short[c]),
-        )
-        for c in np.flatnonzero(np.isfinite(best))
-    ]
-    return sorted(found, key=ContactHypothesis.rank)
+    # At each time the best plane's contact, and every other plane's that explains the pixels too:
+    # a pixel ray meets the table and, beyond it, the floor, and a contact on either fits a
+    # depthless flight (the far one faster); the whole track decides between them.
+    found.sort(key=ContactHypothesis.rank)
+    kept, seen = [], set()
+    for hypothesis in found:
+        if hypothesis.time not in seen or hypothesis.chi2_per_dof <= CONTACT_MAX_CHI2_PER_DOF:
+            kept.append(hypothesis)
+        seen.add(hypothesis.time)
+    return kept
