@@ -170,9 +170,9 @@ def _table_tennis_flight(
     radius, drag, step = TABLE_TENNIS_BALL.radius, 0.1, 1e-4
     p, v = start.astype(float), velocity.astype(float)
     samples, bounces = [], []
-    for index in range(int(round(duration / step)) + 1):
+    for index in range(round(duration / step) + 1):
         t = index * step
-        if index % int(round(1.0 / (rate * step))) == 0:
+        if index % round(1.0 / (rate * step)) == 0:
             samples.append((t, *p))
         v = v + step * (GRAVITY - drag * np.linalg.norm(v) * v)
         p = p + step * v
@@ -214,3 +214,40 @@ def test_a_depthless_table_bounce_is_not_crowded_out_by_the_floor_beyond(seed: i
     table_bounces = [e.t for e in track.bounces if e.plane == "table"]
     frame = 1.0 / recording.scene.camera.fps
     assert any(abs(found - bounces[0]) < frame for found in table_bounces), (table_bounces, bounces)
+
+
+def test_detections_the_track_left_out_beside_a_bounce_anchor_contacts_too() -> None:
+    """Noise-free pixels of a table serve with the three frames around its bounce left out of the
+    track (a filter that mispredicts a bounce gates them out): from the track's own measurements
+    no contact lies within a frame of the bounce; offered as unassociated detections, the one at
+    the bounce anchors the table contact there."""
+    from fmograph.real import table_scene
+
+    serve = (np.array([0.2, -1.3, 0.3]), np.array([0.3, 6.5, 0.5]))
+    t, position, bounces = _table_tennis_flight(*serve, rate=60.0)
+    scene = table_scene(0.0)
+    surfaces = scene_surfaces(scene)
+    u, v, _ = project(scene, position)
+    uv = np.column_stack([u, v])
+    bounce_frame = round(bounces[0] * 60.0)
+    left_out = np.arange(bounce_frame - 1, bounce_frame + 2)
+    measured = np.setdiff1d(np.arange(len(t)), left_out)
+
+    def hypotheses(extra: bool) -> list:
+        return contact_hypotheses(
+            pinhole_rig(scene), surfaces, np.asarray(scene.gravity), t, measured, uv[measured],
+            np.full(measured.size, 0.5), scene.ball.drag_per_metre,
+            unassociated_state=left_out if extra else None, unassociated_uv=uv[left_out] if extra else None,
+        )  # fmt: skip
+
+    table = surfaces.names.index("table")
+
+    def at_bounce(found: list) -> list:
+        plausible = [h for h in found if h.chi2_per_dof <= CONTACT_MAX_CHI2_PER_DOF]
+        return [h for h in plausible if h.plane == table and abs(h.time - bounces[0]) < 1 / 60.0]
+
+    assert not at_bounce(hypotheses(extra=False))
+    found = at_bounce(hypotheses(extra=True))
+    assert found and any(h.state in left_out for h in found)
+    contact = position[bounce_frame]
+    assert min(np.linalg.norm(h.position[:2] - contact[:2]) for h in found) < 0.1

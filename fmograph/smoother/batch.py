@@ -1254,6 +1254,15 @@ def _segment_contacts(
 ) -> list[ContactHypothesis]:
     rows = np.flatnonzero(association >= 0)
     m = association[rows]
+    # The detections of the track's frames it did not take (the filter may have gated out those
+    # beside a bounce it mispredicted) anchor contacts too.
+    first = int(segment.frame[0])
+    state = ctx.meas.frame - first
+    inside = (state >= 0) & (state < len(segment.t))
+    inside[inside] &= association[state[inside]] < 0
+    spare = np.flatnonzero(inside)
+    order = np.argsort(state[spare], kind="stable")
+    spare = spare[order]
     return contact_hypotheses(
         pinhole_rig(ctx.scene),
         ctx.surfaces,
@@ -1263,6 +1272,8 @@ def _segment_contacts(
         ctx.meas.uv[m],
         ctx.meas.pixel_sigma[m],
         ballistic_model(ctx.scene, ctx.options).drag,
+        unassociated_state=state[spare],
+        unassociated_uv=ctx.meas.uv[spare],
     )
 
 

@@ -203,12 +203,18 @@ def contact_hypotheses(
     uv: np.ndarray,
     pixel_sigma: np.ndarray,
     drag: float = 0.0,
+    unassociated_state: np.ndarray | None = None,
+    unassociated_uv: np.ndarray | None = None,
 ) -> list[ContactHypothesis]:
     """Contacts at each measured state and halfway to the next (``measured_state[i]`` has pixel
-    ``uv[i]``, increasing): at each, the plane whose anchored fit explains the pixels around it
-    best, if any plane qualifies (its ray reaches it, the ball approaches it); sorted by χ² per
-    degree of freedom, best first.  Halfway contacts use the mean of the two pixels (a contact
-    falls between frames; at 20 m/s half a frame is 17 cm)."""
+    ``uv[i]``, increasing): at each, every plane whose anchored fit explains the pixels around it
+    (its ray reaches it, the ball approaches it), or the best-fitting one if none does; sorted
+    by :meth:`ContactHypothesis.rank`, best first.  Halfway contacts use the mean of the two
+    pixels (a contact falls between frames; at 20 m/s half a frame is 17 cm).
+
+    ``unassociated_state`` / ``unassociated_uv``: detections of the track's frames that it did
+    not take, tried as contacts too (their pixel the anchor, the window the measurements around
+    them): a filter that mispredicts a bounce gates out the detections next to it."""
     count = measured_state.size
     if count < 2 * MIN_SIDE_MEASUREMENTS + 1 or not surfaces.planes:
         return []
@@ -219,6 +225,18 @@ def contact_hypotheses(
     nxt = index + halfway
     time = 0.5 * (t[measured_state[index]] + t[measured_state[nxt]])
     pixel = 0.5 * (uv[index] + uv[nxt])
+    anchor_state = measured_state[index]
+    if unassociated_state is not None and unassociated_uv is not None and len(unassociated_state):
+        # Between measurements p − 1 and p: the window columns of a halfway contact after p − 1.
+        extra_state = np.asarray(unassociated_state, dtype=int)
+        before = np.searchsorted(measured_state, extra_state) - 1
+        keep = (before >= 0) & (before < count - 1)
+        extra_state, before = extra_state[keep], before[keep]
+        index = np.concatenate([index, before])
+        halfway = np.concatenate([halfway, np.ones(before.size, int)])
+        time = np.concatenate([time, t[extra_state]])
+        pixel = np.concatenate([pixel, np.asarray(unassociated_uv, dtype=float)[keep]])
+        anchor_state = np.concatenate([anchor_state, extra_state])
     # Columns: CONTACT_HALF_WINDOW measurements before the contact, as many after.
     offsets = np.arange(CONTACT_HALF_WINDOW)
     columns = np.concatenate(
@@ -275,7 +293,7 @@ def contact_hypotheses(
             short[slot[improved]] = window is not valid
         found.extend(
             ContactHypothesis(
-                int(measured_state[index[c]]),
+                int(anchor_state[c]),
                 float(time[c]),
                 plane_index,
                 contact[j],
