@@ -32,6 +32,7 @@ BENCHES: list[tuple[str, list[str], list[str]]] = [
     ("bench_track_accuracy.py", [], ["--seeds", "0", "--scenarios", "1"]),
     ("bench_dask.py", [], []),
     ("bench_mcf4ball.py", [], ["--cameras", "2"]),
+    ("bench_real.py", [], ["--datasets", "tt3d_table_tennis_3d", "--fps", "60", "--depth", "pixels"]),
     (
         "compare.py",
         ["--out", "bench/results"],
