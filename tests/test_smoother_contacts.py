@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from fmograph.camera import project
-from fmograph.sim.scenarios import make_scenario
+from fmograph.sim.scenarios import SimulatedShot, make_scenario
 from fmograph.smoother.batch import scene_surfaces
 from fmograph.smoother.contacts import (
     CONTACT_MAX_CHI2_PER_DOF,
+    ContactHypothesis,
     anchored_velocity,
     bounce_matrix,
     contact_hypotheses,
@@ -64,19 +65,14 @@ def test_anchored_velocity_recovers_a_bounce_from_exact_pixels(drag: float) -> N
     assert chi2 < (1e-9 if drag == 0 else 2.0 * tau.size)
 
 
-def test_contact_hypotheses_find_the_front_wall_contact_from_pixels_alone() -> None:
-    """Scenario 2 (a drive into the front wall), noise-free pixels, no depth: among the five best
-    hypotheses is the front-wall contact, within one frame of the true time and 25 cm of the
-    true point — a range no pixel-only smoother start had."""
-    shot = make_scenario("2", 1)
+def _noise_free_hypotheses(shot: SimulatedShot) -> list[ContactHypothesis]:
+    """``contact_hypotheses`` on a shot's exact pixels in every in-view frame (σ 0.5 px, no depth)."""
     scene = shot.scene
-    front = next(e for e in shot.flight.events if e.plane == "front")
     frames = np.flatnonzero(shot.in_view)
     u, v, _ = project(scene, shot.flight.position[frames])
-    surfaces = scene_surfaces(scene)
-    hypotheses = contact_hypotheses(
+    return contact_hypotheses(
         pinhole_rig(scene),
-        surfaces,
+        scene_surfaces(scene),
         np.asarray(scene.gravity),
         shot.flight.t,
         frames,
@@ -84,6 +80,17 @@ def test_contact_hypotheses_find_the_front_wall_contact_from_pixels_alone() -> N
         np.full(frames.size, 0.5),
         scene.ball.drag_per_metre,
     )
+
+
+def test_contact_hypotheses_find_the_front_wall_contact_from_pixels_alone() -> None:
+    """Scenario 2 (a drive into the front wall), noise-free pixels, no depth: among the five best
+    hypotheses is the front-wall contact, within one frame of the true time and 25 cm of the
+    true point — a range no pixel-only smoother start had."""
+    shot = make_scenario("2", 1)
+    scene = shot.scene
+    front = next(e for e in shot.flight.events if e.plane == "front")
+    surfaces = scene_surfaces(scene)
+    hypotheses = _noise_free_hypotheses(shot)
     front_index = surfaces.names.index("front")
     matches = [
         h
@@ -113,18 +120,7 @@ def test_a_contact_followed_closely_by_another_is_found_on_the_short_window() ->
         e for e, following in pairwise(events)
         if e.plane == "front" and following.plane == "left" and following.t - e.t < close
     )  # fmt: skip
-    frames = np.flatnonzero(shot.in_view)
-    u, v, _ = project(scene, shot.flight.position[frames])
-    hypotheses = contact_hypotheses(
-        pinhole_rig(scene),
-        surfaces,
-        np.asarray(scene.gravity),
-        shot.flight.t,
-        frames,
-        np.column_stack([u, v]),
-        np.full(frames.size, 0.5),
-        scene.ball.drag_per_metre,
-    )
+    hypotheses = _noise_free_hypotheses(shot)
     matches = [
         h
         for h in hypotheses
@@ -139,7 +135,6 @@ def test_a_contact_followed_closely_by_another_is_found_on_the_short_window() ->
     first_short = next(i for i, h in enumerate(hypotheses) if h.short_window)
     assert not any(h.short_window for h in hypotheses[:first_short])
     assert all(h.short_window or h.chi2_per_dof > CONTACT_MAX_CHI2_PER_DOF for h in hypotheses[first_short:])
-
 
 
 def test_a_hit_standing_in_for_a_wall_bounce_is_re_solved_through_the_contact(tmp_path: Path) -> None:

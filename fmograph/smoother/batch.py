@@ -1261,8 +1261,6 @@ def _segment_contacts(
     inside = (state >= 0) & (state < len(segment.t))
     inside[inside] &= association[state[inside]] < 0
     spare = np.flatnonzero(inside)
-    order = np.argsort(state[spare], kind="stable")
-    spare = spare[order]
     return contact_hypotheses(
         pinhole_rig(ctx.scene),
         ctx.surfaces,
