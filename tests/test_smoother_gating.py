@@ -8,6 +8,7 @@ import pytest
 from factors.measurement import PinholeRig, predict_pixel_depth
 from fmograph.smoother import gating
 from fmograph.smoother.gating import candidate_innovations, kalman_update
+from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import Measurements
 
 FIELDS = ("residual", "jacobian", "pixel_distance2", "depth_distance2", "joint_distance2")
@@ -116,6 +117,51 @@ def test_a_depth_is_a_bleed_where_the_posterior_says_so() -> None:
     # under σ (the ball at the wall), is a depth just behind it: the two readings coincide.
     assert not bleed_more_likely(np.array([1.0]), np.array([sigma**2]), np.array([0.0]), rate)[0]
     assert not bleed_more_likely(np.linspace(0.01, 0.9, 90), sigma**2, 0.05, rate).any()
+
+
+def _one_reading(
+    depth: float, background: float, position_sd: float
+) -> tuple[Measurements, gating.CandidateInnovations, np.ndarray]:
+    """A camera at the origin looking along +z, the ball predicted 6 m ahead (depth to its near
+    surface ≈ 5.97 m), one detection at its pixel reading ``depth`` with a plane ``background``
+    behind it."""
+    rig = PinholeRig(1000.0, 1000.0, 640.0, 360.0, np.eye(3), np.zeros(3), 0.028575)
+    x = np.array([0.0, 0.0, 6.0, 0.0, 0.0, 0.0])
+    P = np.diag([position_sd**2] * 3 + [1.0] * 3)
+    meas = Measurements(
+        row=np.arange(1),
+        frame=np.zeros(1, dtype=int),
+        t=np.zeros(1),
+        uv=np.array([[640.0, 360.0]]),
+        depth=np.array([depth]),
+        pixel_sigma=np.array([2.0]),
+        depth_sigma=np.array([0.16]),
+        conf=np.ones(1),
+        background=np.array([background]),
+    )
+    return meas, candidate_innovations(rig, x, P, meas, np.arange(1)), P
+
+
+def test_a_depth_that_reads_the_plane_behind_a_confident_prediction_is_dropped() -> None:
+    rate = 0.05
+    # The wall 0.6 m behind a prediction known to 5 cm: a reading at the wall is 3.4σ from the
+    # ball's, inside the χ² gate (3.9σ), and far likelier the wall's.
+    meas, innov, P = _one_reading(6.55, 6.57, 0.05)
+    assert 9.0 < innov.depth_distance2[0] < SmootherOptions().gate_depth
+    assert gating.reads_background(meas, innov, 0, P, rate)
+    # Nothing is a bleed without its prior, without a plane behind, or read off the plane.
+    assert not gating.reads_background(meas, innov, 0, P, 0.0)
+    no_plane, innov_no_plane, _ = _one_reading(6.55, np.nan, 0.05)
+    assert not gating.reads_background(no_plane, innov_no_plane, 0, P, rate)
+    off_plane, innov_off, _ = _one_reading(6.55, 8.0, 0.05)
+    assert not gating.reads_background(off_plane, innov_off, 0, P, rate)
+    # The ball's own reading at the prediction, with the wall right behind it, is kept.
+    at_ball, innov_at_ball, _ = _one_reading(5.99, 6.1, 0.05)
+    assert not gating.reads_background(at_ball, innov_at_ball, 0, P, rate)
+    # A broad prediction (a new track's range known to 40 cm) keeps the reading at the wall: the
+    # plane is not 3σ behind it.
+    broad, innov_broad, P_broad = _one_reading(6.55, 6.57, 0.4)
+    assert not gating.reads_background(broad, innov_broad, 0, P_broad, rate)
 
 
 # --- sharing a frame's candidates among hypotheses -----------------------------------------------

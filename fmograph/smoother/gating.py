@@ -21,6 +21,8 @@ NO_BACKGROUND_DEPTH = 15.0
 # Up to this many candidates the distances are computed in plain floats (closed-form LDLᵀ of the
 # 2×2 / 3×3 innovation covariances); numpy's per-call overhead dominates at these sizes.
 _FEW_CANDIDATES = 8
+# m: a depth this near the plane behind its pixel (or within 2σ of it) may read that plane.
+ON_PLANE_MIN = 0.05
 _IDENTITY_6 = np.eye(6)
 _IDENTITY_6.setflags(write=False)
 
@@ -199,6 +201,36 @@ def bleed_more_likely(
         at_plane = np.exp(-0.5 * ((behind - span) / sd) ** 2) * normal
         bleed = bleed_rate * (between + at_plane)
         return (behind > 0.0) & (span > 0.0) & (bleed > ball)
+
+
+def reads_background(
+    meas: Measurements, innov: CandidateInnovations, k: int, P: np.ndarray, bleed_rate: float
+) -> bool:
+    """Whether candidate k's depth reads the plane behind its pixel (``meas.background``) rather
+    than the ball predicted by ``innov`` with state covariance ``P``.
+
+    Only a depth within 2σ (at least ``ON_PLANE_MIN``) of that plane, where the prediction puts
+    the ball more than 3σ (predictive, depth noise included) in front of the plane, and where a
+    bleed is the likelier reading (:func:`bleed_more_likely`).  The χ² gate alone kept such
+    depths up to 3.9σ, and a few of them pulled a short track's range half a metre towards the
+    wall, after which it lost the ball.  A reading at the plane that the
+    prediction also allows (the ball at the wall, or a broad prediction) is kept.
+    """
+    index = int(innov.index[k])
+    depth = float(meas.depth[index])
+    if meas.background is None or not isfinite(depth):
+        return False
+    behind = float(meas.background[index])
+    depth_sigma = float(meas.depth_sigma[index])
+    if not (isfinite(behind) and abs(depth - behind) < max(2.0 * depth_sigma, ON_PLANE_MIN)):
+        return False
+    row = innov.jacobian[k, 2]
+    predicted_depth = depth + float(innov.residual[k, 2])
+    variance = float(row @ P @ row) + depth_sigma**2
+    span = behind - predicted_depth
+    return span > 3.0 * variance**0.5 and bool(
+        bleed_more_likely(depth - predicted_depth, variance, span, bleed_rate)
+    )
 
 
 def assign_nearest(

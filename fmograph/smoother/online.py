@@ -55,7 +55,13 @@ from fmograph.smoother.filter import (
     seed_depth,
 )
 from fmograph.smoother.forecast import Forecast
-from fmograph.smoother.gating import CandidateInnovations, assign_nearest, candidate_innovations, kalman_step
+from fmograph.smoother.gating import (
+    CandidateInnovations,
+    assign_nearest,
+    candidate_innovations,
+    kalman_step,
+    reads_background,
+)
 from fmograph.smoother.online_forecast import FastForecaster
 from fmograph.smoother.online_hover import HoverWatch, StillSpots
 from fmograph.smoother.online_window import (
@@ -263,6 +269,13 @@ def _observation(meas: Measurements, index: int, use_depth: bool, mahalanobis: f
     )
 
 
+def _depth_gate(
+    meas: Measurements, innov: CandidateInnovations, k: int, P: np.ndarray, options: SmootherOptions
+) -> float:
+    """The χ² gate for candidate k's depth; −1 (no depth passes) where it reads the plane behind."""
+    return -1.0 if reads_background(meas, innov, k, P, options.depth_bleed_rate) else options.gate_depth
+
+
 def _best_inside_gate(innov: CandidateInnovations, options: SmootherOptions) -> int:
     """The candidate with the smallest pixel distance inside the pixel gate, or −1."""
     inside = innov.pixel_distance2 <= options.gate_pixel
@@ -313,8 +326,9 @@ def _follow_all(
     for hypothesis, plane, innov, k in zip(hypotheses, planes, innovations, choice.tolist(), strict=True):
         observation = None
         if k >= 0:
+            gate_depth = _depth_gate(meas, innov, k, hypothesis.P, options)
             hypothesis.x, hypothesis.P, use_depth = kalman_step(
-                hypothesis.x, hypothesis.P, meas, innov, k, options.gate_depth
+                hypothesis.x, hypothesis.P, meas, innov, k, gate_depth
             )
             distance = float(np.sqrt(innov.joint_distance2[k]))
             observation = _observation(meas, int(free[k]), use_depth, distance)
@@ -556,7 +570,8 @@ class OnlineSmoother:
             self._background(u, v) if isfinite(depth) else nan
             for (u, v), depth in zip(meas.uv.tolist(), meas.depth.tolist(), strict=True)
         ]
-        return without_depths_beyond(meas, np.array(surface), self.options)
+        meas = replace(meas, background=np.array(surface, dtype=float))
+        return without_depths_beyond(meas, meas.background, self.options)
 
     def _track_confidence(self) -> float:
         """Mean detector confidence of the track's detections in its last ``confirm_window`` frames."""
@@ -577,7 +592,8 @@ class OnlineSmoother:
                 gating.reasons[index] = OTHER_CANDIDATE
             chosen = _best_inside_gate(innov, options)
             if chosen >= 0:
-                initial, _, use_depth = kalman_step(x_pred, P_pred, meas, innov, chosen, options.gate_depth)
+                gate_depth = _depth_gate(meas, innov, chosen, P_pred, options)
+                initial, _, use_depth = kalman_step(x_pred, P_pred, meas, innov, chosen, gate_depth)
                 observation = _observation(meas, chosen, use_depth, float(gating.mahalanobis[chosen]))
                 gating.choose(observation)
         if observation is None and t - window.last_hit_time > options.max_gap:

@@ -34,10 +34,12 @@ class SmootherOptions:
     re-association against the smoothed track drops a depth behind it where the bleed (the
     plane behind read through the ball, or something between) is the likelier reading
     (``gating.bleed_more_likely``: about 3σ behind instead of the χ² gate's 3.9σ, nearer for a
-    reading at the plane); 0 turns that test off.  The filter's and the online smoother's gates, against a
-    prediction whose range may be overconfident after a stretch without depth, keep the χ²
-    gate alone (with the test there too, 20 seeds of sensor-dropout runs lost two to a wrong
-    basin: mean 7.41 → 8.02 cm)."""
+    reading at the plane); 0 turns that test off.  The online smoother's gates (track and
+    tentatives) drop a depth by the same test where the plane behind lies more than 3σ beyond the
+    prediction (``gating.reads_background``): 60 seeds of sensor-dropout runs, lagged mean
+    17.27 → 15.12 cm.  The batch's initial filter keeps the χ² gate alone (with the test there,
+    against a prediction whose range may be overconfident after a stretch without depth, 20
+    seeds of sensor-dropout runs lost two to a wrong basin: mean 7.41 → 8.02 cm)."""
 
     size_range_sigma_relative: float | None = 0.5
     """Relative σ of the range implied by the box size, for tracks without depth; None: unused."""
