@@ -64,6 +64,7 @@ from fmograph.smoother.gating import (
 )
 from fmograph.smoother.online_forecast import FastForecaster
 from fmograph.smoother.online_hover import HoverWatch, StillSpots
+from fmograph.smoother.online_stitch import HeldTrack, held_chi2, joined_history
 from fmograph.smoother.online_window import (
     HistoryStep,
     Observation,
@@ -433,6 +434,13 @@ class OnlineSmoother:
         self._hovering = False
         self._still_spots = StillSpots()
         self._withdrawn: list[tuple[int, int, int]] = []
+        self._held: HeldTrack | None = None  # the lost track's states not yet due
+        # (frame, t) of the frames since the oldest state a window may hold: the gap a join fills.
+        self._frame_times: deque[tuple[int, float]] = deque(
+            maxlen=int(np.ceil(window / frame_period)) + WINDOW_MARGIN_FRAMES
+        )
+        self.joined_tracks = 0
+        """Tracks joined to the lost track before them (``online_stitch``)."""
         self.lost_states = 0
         """States of windows GTSAM failed to update (never output); 0 in every test so far."""
         self.hovering_states = 0
@@ -475,15 +483,16 @@ class OnlineSmoother:
         if len(candidates) and np.any(np.asarray(candidates.frame) != frame):
             raise ValueError(f"the candidates passed for frame {frame} belong to other frames")
         self._last = (frame, t)
+        self._frame_times.append((frame, t))
         meas = self._measurements(candidates)
         count = len(meas)
         used = np.zeros(count, dtype=bool)
         gating = _Gating.untested(count)
-        lagged: list[StateEstimate] = []
+        lagged: list[StateEstimate] = self._held_due(t)
         if self._window is not None and t - self._window.last_hit_time > self.options.max_gap:
             # Frames were skipped past the end of the track (a caller that passes only frames with
             # detections): it ended in one of them, as it would have frame by frame.
-            lagged.extend(self._end_track())
+            lagged.extend(self._end_track(hold=True))
         window = self._window
         if window is not None:
             try:
@@ -492,6 +501,8 @@ class OnlineSmoother:
                 self._fail_window()
             if gating.chosen >= 0:
                 used[gating.chosen] = True
+                if gating.depth_used and self._held is not None:
+                    self._join_held()  # a depth pins the range that the join test runs back
             if self._window is not None and self._hovering:
                 self._drop_hovering_track(t)
                 gating.withdraw(NOT_BALLISTIC)
@@ -508,7 +519,7 @@ class OnlineSmoother:
         if self._window is not None and (
             self._lost_track or t - self._window.last_hit_time > self.options.max_gap
         ):
-            lagged.extend(self._end_track())
+            lagged.extend(self._end_track(hold=True))
         confirmed = [
             h
             for h in self._tentatives
@@ -524,7 +535,7 @@ class OnlineSmoother:
             >= TAKEOVER_CONFIDENCE_RATIO * track_confidence
         ):
             if self._window is not None:
-                lagged.extend(self._end_track())
+                lagged.extend(self._end_track(hold=True))
             return self._confirm(confirmed, frame, t, gating, lagged)
         # A hypothesis confirmed beside a healthy track is a second object (a distractor): dropped.
         self._tentatives = [
@@ -556,7 +567,8 @@ class OnlineSmoother:
     def finish(self) -> list[StateEstimate]:
         """End of the stream: the lagged estimates still held (the current track ends here)."""
         self._tentatives = []
-        return self._end_track()
+        held, self._held = self._held, None
+        return (held.states if held is not None else []) + self._end_track()
 
     # --- internals -------------------------------------------------------------------------------
 
@@ -667,18 +679,65 @@ class OnlineSmoother:
         if shadow.hopeless(self.options) or not self.context.possible(shadow.hypothesis.x, new=True):
             self._forget_shadow()
 
-    def _end_track(self) -> list[StateEstimate]:
+    def _end_track(self, hold: bool = False) -> list[StateEstimate]:
+        """The ended track's remaining states.  With ``hold`` (the track lost the ball) those not
+        yet due are held for the next track to join (``online_stitch``); a held track before it
+        goes out now."""
         window, self._window = self._window, None
         into_camera, self._lost_track, self._lost_to_box = self._lost_to_box, False, False
         self._forget_shadow()
         if window is None:
             return []
+        observations = window.unreleased_observations()
         try:
-            return window.flush(iterate=not into_camera)
+            states = window.flush(iterate=not into_camera)
         except WindowUpdateError:
             self._window = window
             self._fail_window()
             return []
+        if not hold or into_camera or not states:
+            return states
+        frames = {s.frame for s in states}
+        kept = {f: o for f, o in observations.items() if f in frames}
+        previous, self._held = self._held, HeldTrack(window.track, states, kept)
+        return previous.states if previous is not None else []
+
+    def _held_due(self, t: float) -> list[StateEstimate]:
+        held = self._held
+        if held is None:
+            return []
+        due = held.due(t, self.lag)
+        if not held.states:
+            self._held = None
+        return due
+
+    def _join_held(self) -> None:
+        """Join the track to the held track before it where its flight, run back, passes through
+        the held detections (``online_stitch.joined_history``): the window then spans both, under
+        the held track's id, and the held states are its own now, output at their lag."""
+        held, window = self._held, self._window
+        if held is None or window is None or window.track == held.track:
+            return
+        steps = window.history()
+        if steps is None:
+            return
+        first = steps[0]
+        last_held = held.states[-1].frame
+        gap = [(f, t) for f, t in self._frame_times if last_held < f < first.frame]
+        history = joined_history(self.context, held, gap, steps, (first.state, first.covariance))
+        if history is None:
+            return
+        try:
+            joined = TrackWindow(self.context, held.track, history)
+        except WindowUpdateError:
+            return
+        # One flight must explain both about as well as each explains its own: the χ² the join
+        # adds is that of the 6 continuity constraints it imposes (the racquet-hit test's).
+        added = joined.chi2 - window.chi2 - held_chi2(self.context, held)
+        if not added <= self.options.hit_test_threshold:
+            return
+        self._window, self._held = joined, None
+        self.joined_tracks += 1
 
     def _confirm(
         self, confirmed: list[_Tentative], frame: int, t: float, gating: _Gating, lagged: list[StateEstimate]
@@ -695,6 +754,8 @@ class OnlineSmoother:
             return self._estimate(frame, t, gating, lagged)
         self._track_count += 1
         self._window = window
+        self._join_held()
+        window = self._window
         self._hover.reset()
         self._hovering = False
         self._recent_confidence.clear()

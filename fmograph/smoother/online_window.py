@@ -465,6 +465,30 @@ class TrackWindow:
         pending = [(r.frame, r.observation.candidate) for r in self._pending if r.observation is not None]
         return early + pending
 
+    def history(self) -> list[HistoryStep] | None:
+        """The window's states as a confirmed hypothesis' history, to build a window over more
+        frames from (only the first step's covariance is filled in); None once it has output any."""
+        if self._released is not None or self._early or not self._pending:
+            return None
+        steps = []
+        empty = np.zeros((6, 6))
+        for record in self._pending:
+            interval = self._intervals.get(record.frame)
+            plane = NO_PLANE if interval is None else interval.plane
+            covariance = self._marginal(record.frame) if not steps else empty
+            state = self._estimate(record.frame)
+            steps.append(HistoryStep(record.frame, record.t, state, covariance, plane, record.observation))
+        return steps
+
+    @property
+    def chi2(self) -> float:
+        """The window's χ² (twice the error of its factors at the current estimate)."""
+        return 2.0 * float(self._smoother.getFactors().error(self._smoother.calculateEstimate()))
+
+    def unreleased_observations(self) -> dict[int, Observation]:
+        """The accepted detections of the states not output yet, by frame."""
+        return {r.frame: r.observation for r in self._pending if r.observation is not None}
+
     @property
     def key_count(self) -> int:
         """Variables in the smoother now (states and surfaces)."""
