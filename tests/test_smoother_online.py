@@ -504,3 +504,25 @@ def test_a_depthless_window_that_slides_into_the_camera_is_not_output_there(scen
     track = smooth_online(detections, shot.scene, lag=0.5)
     assert len(track) == len(rows)
     assert ade(track, shot_truth(shot)) < 0.3
+
+
+# --- re-acquisition after a coast ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("followed", [False, True])
+def test_a_lone_detection_after_a_coast_is_output_only_once_another_confirms_it(followed: bool) -> None:
+    """The ball is seen for 30 frames, then not for 9 (0.15 s, longer than a track's confirmation
+    window of 5 frames); one detection on its path comes back, then nothing.  Alone it may be
+    clutter inside the coasting track's grown gate: the coasted states are not output.  With the
+    next frame's detection after it they are, as filled rows."""
+    scene = make_floor_scene()
+    truth = make_parabola_truth(scene, np.array([-1.0, -0.5, 5.0]), np.array([3.0, -1.0, 1.0]), 45)
+    exact = make_exact_detections(scene, truth)
+    seen = np.r_[np.arange(30), [39, 40] if followed else [39]]
+    track = smooth_online(exact.subset(seen), scene, lag=0.5)
+    if followed:
+        np.testing.assert_array_equal(track.frame, np.arange(41))
+        assert set(track.status[30:39]) == {"filled"}
+    else:
+        np.testing.assert_array_equal(track.frame, np.arange(30))
+    assert track.frame[track.status == "observed"].max() == (40 if followed else 29)

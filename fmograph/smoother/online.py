@@ -408,7 +408,10 @@ class OnlineSmoother:
             names=tuple(p.name for p in scene.planes),
         )
         window = max(self.lag, self.options.max_gap) + WINDOW_MARGIN_FRAMES * frame_period
-        self.context = OnlineContext(model, pinhole_rig(scene), surfaces, self.options, window)
+        # After a coast longer than a track's confirmation window, a detection re-acquires the
+        # ball only once another follows within that long (``TrackWindow.confirmed_hit_frame``).
+        reacquire_gap = self.options.confirm_window * frame_period
+        self.context = OnlineContext(model, pinhole_rig(scene), surfaces, self.options, window, reacquire_gap)
         self._forecaster = _Forecaster(FastForecaster(model, surfaces, self.options), frame_period)
         # As the batch filter: a new track replaces one that has not seen the ball for this long.
         self._switch_after = self.options.confirm_window * frame_period
@@ -529,7 +532,9 @@ class OnlineSmoother:
         track_confidence = self._track_confidence()
         if confirmed and (
             self._window is None
-            or t - self._window.last_hit_time >= self._switch_after
+            # A track that has not seen the ball for a confirmation window gives way (a lone
+            # detection after a coast does not count: TrackWindow.confirmed_hit_frame).
+            or t - self._window.confirmed_hit_time >= self._switch_after
             # The detector is far surer of the tentative's detections (as in the batch filter).
             or max(h.confidence_in_last(window_frames) for h in confirmed)
             >= TAKEOVER_CONFIDENCE_RATIO * track_confidence

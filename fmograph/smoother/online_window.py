@@ -117,6 +117,9 @@ class OnlineContext:
     surfaces: Surfaces
     options: SmootherOptions
     window: float  # seconds of states the smoother keeps
+    reacquire_gap: float = float("inf")
+    """Seconds without a detection after which the track's next one re-acquires the ball only
+    once another follows within this long (``TrackWindow.confirmed_hit_frame``)."""
     implausible: list[int] = field(default_factory=lambda: [0], repr=False)
     """States not output because they cannot be the ball (``TrackWindow._plausible``): one count."""
     normals: np.ndarray = field(init=False, repr=False)
@@ -279,6 +282,11 @@ class TrackWindow:
         self._newest: tuple[np.ndarray, np.ndarray] | None = None
         self.last_hit_frame = -1
         self.last_hit_time = float("-inf")
+        # The last detection that followed another within ``context.reacquire_gap``: after a long
+        # coast a lone detection inside the grown gate may be clutter, and the states coasted up
+        # to it are output only once the next detection confirms it (M of N, as a track starts).
+        self.confirmed_hit_frame = -1
+        self.confirmed_hit_time = float("-inf")
         self.newest_frame = -1
         self.newest_t = float("nan")
 
@@ -384,7 +392,7 @@ class TrackWindow:
         while (
             self._pending
             and self._pending[0].t <= t - lag + 1e-9
-            and self._pending[0].frame <= self.last_hit_frame
+            and self._pending[0].frame <= self.confirmed_hit_frame
         ):
             record = self._pending.popleft()
             if self._plausible(record):
@@ -407,7 +415,7 @@ class TrackWindow:
         out += [
             self._output(record)
             for record in self._pending
-            if record.frame <= self.last_hit_frame and self._plausible(record)
+            if record.frame <= self.confirmed_hit_frame and self._plausible(record)
         ]
         self._pending.clear()
         return out
@@ -522,6 +530,8 @@ class TrackWindow:
         self.newest_frame, self.newest_t = frame, t
         self._newest = None
         if observation is not None:
+            if t - self.last_hit_time <= self.context.reacquire_gap + 1e-9:
+                self.confirmed_hit_frame, self.confirmed_hit_time = frame, t
             self.last_hit_frame, self.last_hit_time = frame, t
 
     def _update(self, batch: _Batch) -> None:
