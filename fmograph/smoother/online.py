@@ -408,13 +408,14 @@ class OnlineSmoother:
             names=tuple(p.name for p in scene.planes),
         )
         window = max(self.lag, self.options.max_gap) + WINDOW_MARGIN_FRAMES * frame_period
-        # After a coast longer than a track's confirmation window, a detection re-acquires the
-        # ball only once another follows within that long (``TrackWindow.confirmed_hit_frame``).
-        reacquire_gap = self.options.confirm_window * frame_period
-        self.context = OnlineContext(model, pinhole_rig(scene), surfaces, self.options, window, reacquire_gap)
-        self._forecaster = _Forecaster(FastForecaster(model, surfaces, self.options), frame_period)
         # As the batch filter: a new track replaces one that has not seen the ball for this long.
+        # After a coast that long, too, a detection re-acquires the ball only once another follows
+        # within it (``TrackWindow.confirmed_hit_frame``).
         self._switch_after = self.options.confirm_window * frame_period
+        self.context = OnlineContext(
+            model, pinhole_rig(scene), surfaces, self.options, window, reacquire_gap=self._switch_after
+        )
+        self._forecaster = _Forecaster(FastForecaster(model, surfaces, self.options), frame_period)
         # The surface depth behind each detection serves the batch smoother's depth-bleed test;
         # here only depths are checked against it, in plain floats (prepare_measurements' numpy
         # path is a third of its time per frame).
@@ -693,17 +694,17 @@ class OnlineSmoother:
         self._forget_shadow()
         if window is None:
             return []
-        observations = window.unreleased_observations()
+        hold = hold and not into_camera
+        observations = window.unreleased_observations() if hold else {}  # flush forgets them
         try:
             states = window.flush(iterate=not into_camera)
         except WindowUpdateError:
             self._window = window
             self._fail_window()
             return []
-        if not hold or into_camera or not states:
+        if not hold or not states:
             return states
-        frames = {s.frame for s in states}
-        kept = {f: o for f, o in observations.items() if f in frames}
+        kept = {s.frame: observations[s.frame] for s in states if s.frame in observations}
         previous, self._held = self._held, HeldTrack(window.track, states, kept)
         return previous.states if previous is not None else []
 

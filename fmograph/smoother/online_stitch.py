@@ -22,7 +22,7 @@ not joined.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from itertools import pairwise
 
 import numpy as np
@@ -158,8 +158,5 @@ def joined_history(
             covariance = held_states[0].covariance
         plane = planes_after[k - 1] if k > 0 else NO_PLANE
         steps.append(HistoryStep(frame, t, state, covariance, plane, held.observations.get(frame)))
-    first = new_steps[0]
-    steps.append(
-        HistoryStep(first.frame, first.t, first.state, first.covariance, planes_after[-1], first.observation)
-    )
+    steps.append(replace(first_new, plane=planes_after[-1]))
     return steps + list(new_steps[1:])
