@@ -29,7 +29,7 @@ from fmograph.io.scene import write_scene
 from fmograph.io.stream import TrackStreamWriter, read_detection_stream
 from fmograph.io.track import TRACK_COLUMNS
 from fmograph.metrics import ade
-from fmograph.model import Detections, Scene, Truth
+from fmograph.model import Detections, Scene, Track, Truth
 from fmograph.smoother import smooth
 from fmograph.smoother.batch import smooth_batch
 from fmograph.smoother.online import (
@@ -481,6 +481,32 @@ def test_a_shadow_hypothesis_replaces_a_track_that_keeps_dropping_good_depths(mo
     monkeypatch.setattr(online, "SHADOW_AFTER_DROPS", 10**9)
     without = lagged_ade()
     assert with_shadow < 0.5 * without, (with_shadow, without)
+
+
+@pytest.mark.real
+@WITHOUT_REAL
+def test_the_frames_before_a_shadow_takes_over_are_joined_to_its_track(monkeypatch) -> None:
+    """Real flight 48 filmed at 30 frames/s, depth lost as a stereo sensor loses it: its track
+    took a depth read 2.3 m behind the ball at its third detection and flew off; the shadow seeded
+    on the true depths it then dropped took over at frame 6, and the frames before went out as
+    the misled track had them, 1–3 m off.  Held for the shadow's track with their pixels alone,
+    they are joined to it (``online_stitch``) and follow its flight."""
+    import fmograph.smoother.online as online
+    from fmograph.real import load_real
+    from fmograph.sim.noise import NoiseParams
+
+    recording = load_real(DEFAULT_REAL, camera_fps=30.0, params=NoiseParams(depth_dropout="sensor")).recordings[48]
+
+    def lagged() -> tuple[float, Track]:
+        track = smooth_online(recording.detections, recording.scene, lag=0.5)
+        return 100.0 * ade(track, recording.truth), track
+
+    joined, track = lagged()
+    monkeypatch.setattr(online, "joined_history", lambda *args: None)
+    apart, _ = lagged()
+    assert joined < 10.0 and joined < 0.3 * apart, (joined, apart)
+    early = track.frame < 6
+    assert early.any() and np.unique(track.track_id).size == 1
 
 
 @pytest.mark.parametrize(("scenario", "seed"), [("1", 5), ("5", 2)])

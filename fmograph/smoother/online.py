@@ -514,8 +514,7 @@ class OnlineSmoother:
                 self._follow_shadow(frame, t, meas, gating)
                 shadow = self._shadow  # a shadow that left the room is already forgotten
                 if shadow is not None and shadow.wins(self.options):
-                    # The track's unreleased states over the shadow's frames are replaced by its own.
-                    lagged.extend(s for s in self._end_track() if s.frame < shadow.first_frame)
+                    lagged.extend(self._end_shadowed_track(shadow.first_frame))
                     return self._confirm([shadow.hypothesis], frame, t, gating, lagged)
         # Tentative hypotheses run beside the track on the candidates it did not take: after a
         # racquet hit the track loses the ball, and one of them picks it up.
@@ -706,6 +705,22 @@ class OnlineSmoother:
             return states
         kept = {s.frame: observations[s.frame] for s in states if s.frame in observations}
         previous, self._held = self._held, HeldTrack(window.track, states, kept)
+        return previous.states if previous is not None else []
+
+    def _end_shadowed_track(self, first_frame: int) -> list[StateEstimate]:
+        """End the track its shadow replaces.  Its unreleased states over the shadow's frames
+        are replaced by the shadow's own; those before are held for the shadow's track to join
+        (``online_stitch``) with their pixels alone: the depths the track took led it off the
+        range that the shadow's depths have (a held track before it goes out now)."""
+        window = self._window
+        assert window is not None
+        observations = window.unreleased_observations()
+        states = [s for s in self._end_track() if s.frame < first_frame]
+        if not states:
+            return []
+        held = [s.frame for s in states if s.frame in observations]
+        pixels = {frame: replace(observations[frame], depth=nan) for frame in held}
+        previous, self._held = self._held, HeldTrack(window.track, states, pixels)
         return previous.states if previous is not None else []
 
     def _held_due(self, t: float) -> list[StateEstimate]:
