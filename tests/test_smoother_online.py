@@ -495,7 +495,8 @@ def test_the_frames_before_a_shadow_takes_over_are_joined_to_its_track(monkeypat
     from fmograph.real import load_real
     from fmograph.sim.noise import NoiseParams
 
-    recording = load_real(DEFAULT_REAL, camera_fps=30.0, params=NoiseParams(depth_dropout="sensor")).recordings[48]
+    sensor = NoiseParams(depth_dropout="sensor")
+    recording = load_real(DEFAULT_REAL, camera_fps=30.0, params=sensor).recordings[48]
 
     def lagged() -> tuple[float, Track]:
         track = smooth_online(recording.detections, recording.scene, lag=0.5)
