@@ -121,10 +121,14 @@ from fmograph.sim.scenarios import SimulatedShot, make_scenario  # noqa: E402
 
 @lru_cache(maxsize=32)
 def simulated_case(
-    scenario: str, seed: int, params: NoiseParams | None = None, duration: float | None = None
+    scenario: str,
+    seed: int,
+    params: NoiseParams | None = None,
+    duration: float | None = None,
+    fps: float = 60.0,
 ) -> tuple[SimulatedShot, Detections, DetectionLabels]:
     """A simulated shot and its noisy detections (cached: treat the result as read-only)."""
-    shot = make_scenario(scenario, seed, duration=duration)
+    shot = make_scenario(scenario, seed, duration=duration, fps=fps)
     detections, labels = detections_from_truth(shot, params or NoiseParams(), seed=seed)
     return shot, detections, labels
 

@@ -212,7 +212,9 @@ def _past_the_table_end(scene, seconds: float = 0.55) -> tuple[np.ndarray, np.nd
 @pytest.mark.parametrize("mode", ["batch", "online"])
 def test_a_ball_past_the_tables_end_is_not_held_above_its_level(tmp_path: Path, mode: str) -> None:
     """The table has edges: a flight beyond its end drops below the table's level without a bounce.
-    With the table as an infinite plane the tracker must keep the ball above it (and fails)."""
+    With the table as an infinite plane the tracker must keep the ball above it (and fails: the
+    online track too, 67 cm against 1.6; since session 23 a tentative picks the ball up below the
+    table beside the coasting track and takes over, 4.4 cm, still well off)."""
     from dataclasses import replace
 
     from fmograph.metrics import position_errors
@@ -231,7 +233,7 @@ def test_a_ball_past_the_tables_end_is_not_held_above_its_level(tmp_path: Path, 
     endless = replace(scene.plane("table"), extent=None)
     infinite = scene.with_planes((endless, scene.plane("floor")))
     held = position_errors(smooth(recording.detections, infinite, mode=mode), recording.truth)
-    assert np.mean(held) > 4 * np.mean(errors)
+    assert np.mean(held) > (4 if mode == "batch" else 2) * np.mean(errors)
 
 
 def test_the_surface_behind_a_ball_past_the_tables_end_is_the_floor() -> None:

@@ -449,13 +449,14 @@ def test_a_track_that_took_one_stray_detection_gives_the_shared_frames_to_the_ne
     into one (the later one used to start at 258, on its own: 16.6 cm ADE over the rally).  The
     rest of the rally depends on the online smoother's track, one of the graph's starts: 6.6 cm
     in session 21, 5.2 or 10.3 cm with session 22's online changes (the re-acquisition rule took
-    the online rows 244-257, coasted 1-7 m off, out of that start)."""
+    the online rows 244-257, coasted 1-7 m off, out of that start), 5.5 cm since session 23's
+    (a tentative confirmed beside a coasting online track is followed on)."""
     from fmograph.metrics import ade
 
     shot, detections, _ = simulated_case("rally", 1, NoiseParams(depth_dropout="sensor"))
     track = smooth_batch(detections, shot.scene)
     assert np.unique(track.track_id).size == 1
-    assert ade(track, shot_truth(shot)) < 0.12
+    assert ade(track, shot_truth(shot)) < 0.1
 
 
 def test_a_head_relaunched_from_its_depths_stops_at_the_next_hit() -> None:

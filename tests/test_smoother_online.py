@@ -510,6 +510,24 @@ def test_the_frames_before_a_shadow_takes_over_are_joined_to_its_track(monkeypat
     assert early.any() and np.unique(track.track_id).size == 1
 
 
+def test_a_tentative_confirmed_beside_a_coasting_track_is_followed_until_it_takes_over(monkeypatch) -> None:
+    """Scenario 2 seed 4 at 30 frames/s, depth lost as a stereo sensor loses it: the track loses
+    the ball and coasts.  A tentative on the ball confirmed before the takeover span had run out
+    was dropped as a second object, as were the ones after it, each confirming too early in turn
+    (lagged ADE 85.5 cm); beside a track that missed the frame it is now followed on."""
+    from fmograph.sim.noise import NoiseParams
+
+    shot, detections, _ = simulated_case("2", 4, NoiseParams(depth_dropout="sensor"), fps=30.0)
+
+    def lagged_ade() -> float:
+        return ade(smooth_online(detections, shot.scene, lag=0.5), shot.flight.truth())
+
+    followed = lagged_ade()
+    monkeypatch.setattr(OnlineSmoother, "_track_took", lambda self, frame: self._window is not None)
+    dropped = lagged_ade()
+    assert followed < 0.1 and followed < 0.2 * dropped, (followed, dropped)
+
+
 @pytest.mark.parametrize(("scenario", "seed"), [("1", 5), ("5", 2)])
 def test_a_depthless_window_that_slides_into_the_camera_is_not_output_there(scenario: str, seed: int) -> None:
     """Depth as a stereo camera gives it for a small fast ball (none beyond ≈10 m): these shots

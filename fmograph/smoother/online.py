@@ -543,10 +543,11 @@ class OnlineSmoother:
                 lagged.extend(self._end_track(hold=True))
             return self._confirm(confirmed, frame, t, gating, lagged)
         # A hypothesis confirmed beside a healthy track is a second object (a distractor): dropped.
+        healthy = self._track_took(frame)
         self._tentatives = [
             h
             for h in self._tentatives
-            if not h.confirmable(self.options)
+            if not (healthy and h.confirmable(self.options))
             and not h.missed_twice()
             and t - h.last_hit_time < TENTATIVE_PATIENCE
             and self.context.possible(h.x, new=True)
@@ -653,6 +654,16 @@ class OnlineSmoother:
         self._hovering = False
         self._hover.reset()
         self._forget_shadow()
+
+    def _track_took(self, frame: int) -> bool:
+        """Whether the track took a detection in this frame.  Beside such a track a confirmed
+        tentative that may not take over yet is a second object, and dropped; beside one that
+        missed it, it is followed on, since the track may have lost the ball.  Dropped there too,
+        a tentative that confirmed before the takeover span ran out was lost, and its successors,
+        seeded on the ball's later detections, each confirmed too early in turn (real flight at 30
+        frames/s: 15 frames with true depths after a missed bounce, none tracked).  The batch filter
+        keeps the stricter rule: there it cost sensor-dropout runs more than it gained."""
+        return self._window is not None and self._window.last_hit_frame == frame
 
     def _follow_shadow(self, frame: int, t: float, meas: Measurements, gating: _Gating) -> None:
         """Seed, follow and score the shadow hypothesis of a track that keeps dropping depths."""
