@@ -449,8 +449,8 @@ def test_a_track_that_took_one_stray_detection_gives_the_shared_frames_to_the_ne
     into one (the later one used to start at 258, on its own: 16.6 cm ADE over the rally).  The
     rest of the rally depends on the online smoother's track, one of the graph's starts: 6.6 cm
     in session 21, 5.2 or 10.3 cm with session 22's online changes (the re-acquisition rule took
-    the online rows 244-257, coasted 1-7 m off, out of that start), 5.5 cm since session 23's
-    (a tentative confirmed beside a coasting online track is followed on)."""
+    the online rows 244-257, coasted 1-7 m off, out of that start), 7.4 cm since session 23's
+    (a tentative with a depth, confirmed beside a coasting online track, is followed on)."""
     from fmograph.metrics import ade
 
     shot, detections, _ = simulated_case("rally", 1, NoiseParams(depth_dropout="sensor"))

@@ -214,6 +214,10 @@ class _Tentative:
         steps = self.history[-frames:]
         return mean_confidence(step.observation.conf for step in steps if step.observation is not None)
 
+    def took_depth(self) -> bool:
+        """Whether any of its detections' depths entered."""
+        return any(step.observation is not None and step.observation.depth_used for step in self.history)
+
     def missed_twice(self) -> bool:
         return len(self.history) >= 2 and all(step.observation is None for step in self.history[-2:])
 
@@ -547,7 +551,7 @@ class OnlineSmoother:
         self._tentatives = [
             h
             for h in self._tentatives
-            if not (healthy and h.confirmable(self.options))
+            if not ((healthy or not h.took_depth()) and h.confirmable(self.options))
             and not h.missed_twice()
             and t - h.last_hit_time < TENTATIVE_PATIENCE
             and self.context.possible(h.x, new=True)
@@ -658,11 +662,13 @@ class OnlineSmoother:
     def _track_took(self, frame: int) -> bool:
         """Whether the track took a detection in this frame.  Beside such a track a confirmed
         tentative that may not take over yet is a second object, and dropped; beside one that
-        missed it, it is followed on, since the track may have lost the ball.  Dropped there too,
-        a tentative that confirmed before the takeover span ran out was lost, and its successors,
-        seeded on the ball's later detections, each confirmed too early in turn (real flight at 30
-        frames/s: 15 frames with true depths after a missed bounce, none tracked).  The batch filter
-        keeps the stricter rule: there it cost sensor-dropout runs more than it gained."""
+        missed it, a tentative that took a depth is followed on, since the track may have lost the
+        ball.  Dropped there too, a tentative that confirmed before the takeover span ran out was
+        lost, and its successors, seeded on the ball's later detections, each confirmed too early
+        in turn (real flight at 30 frames/s: 15 frames with true depths after a missed bounce, none
+        tracked).  A depthless one is still dropped: on real depthless detections (mcf4ball) the
+        ones kept took over with wrong ranges.  The batch filter keeps the stricter rule: there it
+        cost sensor-dropout runs more than it gained."""
         return self._window is not None and self._window.last_hit_frame == frame
 
     def _follow_shadow(self, frame: int, t: float, meas: Measurements, gating: _Gating) -> None:
