@@ -720,9 +720,7 @@ class OnlineSmoother:
             return []
         if not hold or not states:
             return states
-        kept = {s.frame: observations[s.frame] for s in states if s.frame in observations}
-        previous, self._held = self._held, HeldTrack(window.track, states, kept)
-        return previous.states if previous is not None else []
+        return self._hold(window.track, states, observations)
 
     def _end_shadowed_track(self, first_frame: int) -> list[StateEstimate]:
         """End the track its shadow replaces.  Its unreleased states over the shadow's frames
@@ -735,9 +733,16 @@ class OnlineSmoother:
         states = [s for s in self._end_track() if s.frame < first_frame]
         if not states:
             return []
-        held = [s.frame for s in states if s.frame in observations]
-        pixels = {frame: replace(observations[frame], depth=nan) for frame in held}
-        previous, self._held = self._held, HeldTrack(window.track, states, pixels)
+        pixels = {frame: replace(observation, depth=nan) for frame, observation in observations.items()}
+        return self._hold(window.track, states, pixels)
+
+    def _hold(
+        self, track: int, states: list[StateEstimate], observations: dict[int, Observation]
+    ) -> list[StateEstimate]:
+        """Hold an ended track's states (with the detections of their frames) for the next track
+        to join; the held track before it goes out now."""
+        kept = {s.frame: observations[s.frame] for s in states if s.frame in observations}
+        previous, self._held = self._held, HeldTrack(track, states, kept)
         return previous.states if previous is not None else []
 
     def _held_due(self, t: float) -> list[StateEstimate]:
