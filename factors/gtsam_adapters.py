@@ -94,15 +94,22 @@ def motion_factor(
     *,
     key_drag: int | None = None,
     memoise: bool = False,
+    propagate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> gtsam.CustomFactor:
     """Ballistic motion from state i to state j over dt: r = x_j − propagate(x_i, dt).
 
     ``noise`` defaults to Gaussian.Covariance(model.Q(dt)); with ``key_drag`` the drag is read
     from that Vector1 variable instead of ``model.drag``; ``memoise`` re-uses the last
     linearisation while the variables stay put (for incremental smoothers, see ``_Memoised``).
+    ``propagate``: x_i → (x_next, d x_next/d x_i), the model's map over dt in place of
+    ``model.propagate_with_jacobians`` (a compiled copy of it, say); not with ``key_drag``.
     """
     if noise is None:
         noise = _process_noise(model, dt)
+    if propagate is not None:
+        if key_drag is not None:
+            raise ValueError("a supplied propagate has no drag derivative: not with key_drag")
+        return _custom(noise, [key_i, key_j], partial(_supplied_motion_error, propagate), memoise)
     keys = [key_i, key_j] if key_drag is None else [key_i, key_j, key_drag]
     drag_models = None if key_drag is None else _DragModels(model)
     return _custom(noise, keys, partial(_motion_error, model, float(dt), drag_models), memoise)
@@ -136,8 +143,18 @@ def bounce_factor(
     *,
     key_drag: int | None = None,
     memoise: bool = False,
+    propagate: Callable[[np.ndarray, float, float], tuple[np.ndarray, ...]] | None = None,
 ) -> gtsam.CustomFactor:
-    """A bounce on ``plane`` between states i and j; the surface variable is [restitution, friction]."""
+    """A bounce on ``plane`` between states i and j; the surface variable is [restitution, friction].
+
+    ``propagate``: (x_i, e, μ) → (x_next, d/d x_i, d/d e, d/d μ), the bounce map over dt in place
+    of ``propagate_bounce_with_jacobians`` (a compiled copy of it, say); not with ``key_drag``.
+    """
+    if propagate is not None:
+        if key_drag is not None:
+            raise ValueError("a supplied propagate has no drag derivative: not with key_drag")
+        keys = [key_i, key_j, key_surface]
+        return _custom(noise, keys, partial(_supplied_bounce_error, propagate), memoise)
     keys = [key_i, key_j, key_surface] if key_drag is None else [key_i, key_j, key_surface, key_drag]
     drag_models = None if key_drag is None else _DragModels(model)
     return _custom(noise, keys, partial(_bounce_error, model, float(dt), plane, drag_models), memoise)
@@ -153,13 +170,16 @@ def rolling_factor(
     normal_speed_sigma: float,
     *,
     memoise: bool = False,
+    residual_of: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, ...]] | None = None,
 ) -> gtsam.CustomFactor:
     """Rolling along ``plane`` from state i to state j (:mod:`factors.rolling`): motion under
     gravity's tangential part along the plane, state j held on it (σ in metres and m/s; the
-    white acceleration along the plane is ``model.accel_psd``'s)."""
+    white acceleration along the plane is ``model.accel_psd``'s).  ``residual_of``: (x_i, x_j) →
+    (r, d r/d x_i, d r/d x_j) in place of ``rolling_residual`` (a compiled copy of it, say)."""
     covariance = rolling_covariance(model, float(dt), float(contact_sigma), float(normal_speed_sigma))
     noise = gtsam.noiseModel.Gaussian.Covariance(covariance)
-    residual_of = partial(rolling_residual, model, dt=float(dt), plane=plane)
+    if residual_of is None:
+        residual_of = partial(rolling_residual, model, dt=float(dt), plane=plane)
     return _custom(noise, [key_i, key_j], partial(_pair_error, residual_of), memoise)
 
 
@@ -186,11 +206,17 @@ def pixel_depth_factor(
     robust: str | None = None,
     robust_k: float | None = None,
     memoise: bool = False,
+    residual_of: Callable[[PinholeRig, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> gtsam.CustomFactor:
-    """A detection [u, v, surface depth] of the state under ``key`` (σ in px, px, m)."""
+    """A detection [u, v, surface depth] of the state under ``key`` (σ in px, px, m).
+
+    ``residual_of``: (rig, x, measured) → (residual, d residual/d x) for one state, in place of
+    ``pixel_depth_residual`` (a compiled copy of it, say).
+    """
     observed = _vector(measured, 3, "measured")
     noise = measurement_noise(sigmas, 3, robust, robust_k)
-    return _custom(noise, [key], partial(_camera_error, pixel_depth_residual, rig, observed), memoise)
+    error = partial(_camera_error, residual_of or pixel_depth_residual, rig, observed)
+    return _custom(noise, [key], error, memoise)
 
 
 def pixel_factor(
@@ -201,11 +227,13 @@ def pixel_factor(
     robust: str | None = None,
     robust_k: float | None = None,
     memoise: bool = False,
+    residual_of: Callable[[PinholeRig, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> gtsam.CustomFactor:
-    """A detection [u, v] without depth."""
+    """A detection [u, v] without depth (``residual_of`` as ``pixel_depth_factor``'s)."""
     observed = _vector(measured, 2, "measured")
     noise = measurement_noise(sigmas, 2, robust, robust_k)
-    return _custom(noise, [key], partial(_camera_error, pixel_residual, rig, observed), memoise)
+    error = partial(_camera_error, residual_of or pixel_residual, rig, observed)
+    return _custom(noise, [key], error, memoise)
 
 
 def state_prior(key: int, mean: np.ndarray, covariance: np.ndarray) -> gtsam.PriorFactorVector:
@@ -283,6 +311,20 @@ def _motion_error(
     return x_j - predicted
 
 
+def _supplied_motion_error(
+    propagate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    jacobians: JacobianList,
+) -> np.ndarray:
+    keys = this.keys()
+    predicted, d_state = propagate(values.atVector(keys[0]))
+    if jacobians is not None:
+        jacobians[0] = -d_state
+        jacobians[1] = _IDENTITY
+    return values.atVector(keys[1]) - predicted
+
+
 def _lifted_motion_error(
     model: BallisticModel, dt: float, this: gtsam.CustomFactor, values: gtsam.Values, jacobians: JacobianList
 ) -> np.ndarray:
@@ -322,6 +364,22 @@ def _bounce_error(
     if drag_models is not None:
         jacobians[3] = -d_drag[:, None]
     return x_j - predicted
+
+
+def _supplied_bounce_error(
+    propagate: Callable[[np.ndarray, float, float], tuple[np.ndarray, ...]],
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    jacobians: JacobianList,
+) -> np.ndarray:
+    keys = this.keys()
+    restitution, friction = values.atVector(keys[2]).tolist()
+    predicted, d_state, d_e, d_mu = propagate(values.atVector(keys[0]), restitution, friction)
+    if jacobians is not None:
+        jacobians[0] = -d_state
+        jacobians[1] = _IDENTITY
+        jacobians[2] = -np.stack([d_e, d_mu], axis=1)
+    return values.atVector(keys[1]) - predicted
 
 
 def _contact_gap_error(

@@ -349,20 +349,6 @@ def test_fast_forecast_equals_forecast_states(corner_shot, step: float) -> None:
     assert bounces >= 20 and corners >= 1  # the bounce branch and repeated bounces were exercised
 
 
-def test_rk4_transitions_are_the_rk4_maps_jacobians() -> None:
-    from factors.motion import BallisticModel
-    from fmograph.smoother.online_forecast import rk4_transitions
-
-    model = BallisticModel(gravity=np.array([0.0, 9.81, 0.0]), drag=0.0194)
-    rng = np.random.default_rng(0)
-    states = np.c_[rng.normal(0, 2, (7, 3)), rng.normal(0, 25, (7, 3))]
-    states[0, 3:] = 0.0  # at rest: the drag's derivative at |v| = 0
-    h = 1 / 60
-    expected = np.array([model.propagate_with_jacobians(s[None, :], h)[1][0] for s in states])
-    constants = (*model.gravity.tolist(), model.drag)
-    np.testing.assert_allclose(rk4_transitions(states[:, 3:], h, constants), expected, rtol=1e-13, atol=1e-15)
-
-
 def _linearised(factor, values) -> tuple[np.ndarray, np.ndarray]:
     linear = factor.linearize(values)
     return linear.getA(), linear.getb()

@@ -13,10 +13,13 @@ from math import exp, isfinite, sqrt
 
 import numpy as np
 
-from factors.bounce import ContactPlane, contact_time, propagate_bounce_with_jacobians
+from factors._batch import single_substep_count
+from factors.bounce import ContactPlane, contact_time
 from factors.measurement import PinholeRig
 from factors.motion import BallisticModel
 from fmograph.camera import first_plane_depth
+from fmograph.smoother.compiled import bounce as compiled_bounce
+from fmograph.smoother.compiled import motion as compiled_motion
 from fmograph.smoother.gating import NO_BACKGROUND_DEPTH, assign_nearest, candidate_innovations, kalman_step
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import Measurements
@@ -55,6 +58,28 @@ class Surfaces:
         return tuple(p.extent for p in self.planes)
 
     @cached_property
+    def bounce_geometry(self) -> tuple[tuple[np.ndarray, float, np.ndarray], ...]:
+        """Per plane (normal, offset, parts) for ``compiled_bounce.bounce_step``: parts (4, 3, 3) are
+        the n̂n̂ᵀ, I − n̂n̂ᵀ, d R/d e and d R/d μ of ``factors._single.PlaneData``."""
+        geometry = []
+        for plane in self.planes:
+            data = plane._data
+            parts = np.array([data.normal_part, data.tangent_part, data.d_restitution, data.d_friction])
+            geometry.append((np.array(data.normal), float(data.offset), parts))
+        return tuple(geometry)
+
+    @cached_property
+    def contact_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For ``compiled_bounce.first_contact``: (planes, 4) normal and offset, (planes, 2, 3) extents
+        (zeros where none) and (planes,) whether each plane has one."""
+        planes = np.array([[*p.normal.tolist(), p.offset] for p in self.planes], dtype=float).reshape(-1, 4)
+        extents = np.array(
+            [np.zeros((2, 3)) if p.extent is None else p.extent for p in self.planes], dtype=float
+        ).reshape(-1, 2, 3)
+        has_extent = np.array([p.extent is not None for p in self.planes], dtype=bool)
+        return planes, extents, has_extent
+
+    @cached_property
     def _plane_floats(self) -> tuple[tuple[float, float, float, float], ...]:
         """(n_x, n_y, n_z, offset) per plane as floats, for the per-frame reach test."""
         return tuple((*p.normal.tolist(), p.offset) for p in self.planes)
@@ -64,6 +89,21 @@ def first_contact(model: BallisticModel, surfaces: Surfaces, x: np.ndarray, dt: 
     """The plane the ball meets first within ``dt`` from state ``x`` (NO_PLANE if none) and when."""
     if not surfaces.planes or dt <= 0:
         return NO_PLANE, float("nan")
+    if isfinite(dt):
+        # The loop below and contact_time's one-row path, compiled (the same bits): the filter, the
+        # online window and its forecast ask every frame, ~10 µs a plane within reach in Python.
+        planes, extents, has_extent = surfaces.contact_arrays
+        plane, tau = compiled_bounce.first_contact(
+            np.array(model._constants),
+            model.max_step,
+            planes,
+            extents,
+            has_extent,
+            np.array(x, dtype=float),
+            dt,
+            single_substep_count(dt, model.max_step),
+        )
+        return int(plane), float(tau)
     px, py, pz, vx, vy, vz = x.tolist()
     gx, gy, gz = model.gravity.tolist()
     # A plane farther than the ball can travel in dt (with gravity's help) cannot be reached.
@@ -77,6 +117,27 @@ def first_contact(model: BallisticModel, surfaces: Surfaces, x: np.ndarray, dt: 
         if isfinite(tau) and 0.0 <= tau <= dt and tau < best_tau:
             best_plane, best_tau = index, tau
     return best_plane, best_tau
+
+
+def plane_contact_time(
+    model: BallisticModel, surfaces: Surfaces, plane: int, x: np.ndarray, dt: float
+) -> float:
+    """``factors.bounce.contact_time`` of one state with ``surfaces.planes[plane]`` within a finite
+    dt > 0, compiled (the same bits): NaN where the path meets none of it."""
+    planes, extents, has_extent = surfaces.contact_arrays
+    return float(
+        compiled_bounce.contact_time(
+            np.array(model._constants),
+            model.max_step,
+            np.array(x, dtype=float),
+            dt,
+            single_substep_count(dt, model.max_step),
+            planes[plane, :3].copy(),
+            float(planes[plane, 3]),
+            extents[plane],
+            bool(has_extent[plane]),
+        )
+    )
 
 
 def bounce_noise(x_contact_speed: float, options: SmootherOptions) -> float:
@@ -95,11 +156,15 @@ def predict(
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Propagate a state and its covariance by ``dt`` through at most one bounce."""
     plane, _ = first_contact(model, surfaces, x, dt)
-    if plane == NO_PLANE:
-        x_new, F, _ = model.propagate_with_jacobians(x[None, :], dt)
-        F = F[0]
+    if plane == NO_PLANE and isfinite(dt):
+        # propagate_with_jacobians' bits, compiled (~15 µs a call in Python floats, every frame).
+        count = single_substep_count(dt, model.max_step)
+        constants = np.array(model._constants)
+        x_new, F = compiled_motion.motion_step(constants, np.array(x, dtype=float), dt, count)
         Q = model.Q(dt)
-        x_new = x_new[0]
+    elif plane == NO_PLANE:
+        x_new, F, _ = model.propagate_with_jacobians(x, dt)
+        Q = model.Q(dt)
     else:
         x_new, F, Q = bounce_transition(model, surfaces, x, dt, plane, options)
     P_new = F @ P @ F.T + Q
@@ -115,20 +180,29 @@ def bounce_transition(
     options: SmootherOptions,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One step of ``dt`` through a bounce on ``plane``: (next state, its Jacobian, the step's
-    process noise — the motion's, the bounce's velocity noise and the surface parameters' σ)."""
-    x_new, F, F_e, F_mu, _ = propagate_bounce_with_jacobians(
-        model,
-        x[None, :],
-        np.array([dt]),
-        surfaces.planes[plane],
-        surfaces.restitution[plane],
-        surfaces.friction[plane],
+    process noise — the motion's, the bounce's velocity noise and the surface parameters' σ).
+
+    The map and its Jacobians are ``factors.bounce.propagate_bounce_with_jacobians``' for one row,
+    bit for bit, compiled (``compiled_bounce.bounce_step``): the filter, the online forecast and
+    the online predict take it every few frames, ~60 µs a step in Python floats.
+    """
+    count = single_substep_count(dt, model.max_step)
+    normal, offset, parts = surfaces.bounce_geometry[plane]
+    return compiled_bounce.bounce_step(
+        np.array(model._constants),
+        np.array(x, dtype=float),
+        dt / count,
+        count,
+        normal,
+        offset,
+        parts,
+        float(surfaces.restitution[plane]),
+        float(surfaces.friction[plane]),
+        model.Q(dt),
+        bounce_noise(float(np.linalg.norm(x[3:])), options),
+        options.restitution_sigma**2,
+        options.friction_sigma**2,
     )
-    Q = model.Q(dt).copy()
-    Q[3:, 3:] += bounce_noise(float(np.linalg.norm(x[3:])), options) * np.eye(3)
-    Q += options.restitution_sigma**2 * np.outer(F_e[0], F_e[0])
-    Q += options.friction_sigma**2 * np.outer(F_mu[0], F_mu[0])
-    return x_new[0], F[0], Q
 
 
 @dataclass
@@ -288,7 +362,7 @@ def _frame_groups(meas: Measurements) -> dict[int, np.ndarray]:
 def mean_confidence(confidences: Iterable[float]) -> float:
     """The mean of a track's detector confidences; 0 without any (it then believes in nothing)."""
     values = list(confidences)
-    return float(np.mean(values)) if values else 0.0
+    return sum(values) / len(values) if values else 0.0
 
 
 TAKEOVER_CONFIDENCE_RATIO = 2.0

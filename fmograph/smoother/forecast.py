@@ -11,10 +11,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from factors._batch import single_substep_count
 from factors.bounce import ContactPlane
 from factors.motion import BallisticModel
-from factors.rolling import rolling_model
 from fmograph.model import Scene, Track
+from fmograph.smoother.compiled import motion as compiled_motion
 from fmograph.smoother.filter import NO_PLANE, Surfaces, predict
 from fmograph.smoother.graph import ROLL_ACCEL_PSD, ROLL_CONTACT_SIGMA, ROLL_NORMAL_SPEED_SIGMA, rolling_plane
 from fmograph.smoother.options import SmootherOptions
@@ -82,12 +83,21 @@ def rolling_transition(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One step of ``dt`` rolling on plane ``floor``: (next state, its Jacobian, process noise)."""
     plane = surfaces.planes[floor]
-    normal = plane.normal
-    moved, F, _ = rolling_model(model, plane).propagate_with_jacobians(np.asarray(state, float)[None], dt)
-    x_new = moved[0].copy()
-    x_new[:3] -= float(plane.signed_distance(x_new[:3])) * normal
-    x_new[3:] -= float(x_new[3:] @ normal) * normal
-    return x_new, along_plane(plane) @ F[0], rolling_noise(model, plane, dt)
+    # The rolling model's motion step, then the state held on the plane, compiled (every frame of
+    # a ball rolling on the floor, online).
+    x_new, F = compiled_motion.rolling_step(
+        compiled_motion.rolling_constants(model, plane),
+        plane.normal,
+        plane.offset,
+        np.array(state, dtype=float),
+        dt,
+        single_substep_count(dt, model.max_step),
+    )
+    return x_new, F, rolling_noise(model, plane, dt)
+
+
+_ROLLING_NOISES: dict[tuple[float, ...], np.ndarray] = {}
+_REMEMBERED = 256  # entries (emptied when full): a stream asks for the same few dt every frame
 
 
 def along_plane(plane: ContactPlane) -> np.ndarray:
@@ -101,13 +111,20 @@ def along_plane(plane: ContactPlane) -> np.ndarray:
 
 def rolling_noise(model: BallisticModel, plane: ContactPlane, dt: float) -> np.ndarray:
     """(6, 6) process noise of one rolling step of ``dt``: the rolling white acceleration along
-    the plane, the contact and normal-speed σ² across it."""
-    normal = plane.normal
-    keep = along_plane(plane)
-    Q = keep @ (model.Q(dt) * (ROLL_ACCEL_PSD / model.accel_psd)) @ keep
-    Q[:3, :3] += ROLL_CONTACT_SIGMA**2 * np.outer(normal, normal)
-    Q[3:, 3:] += ROLL_NORMAL_SPEED_SIGMA**2 * np.outer(normal, normal)
-    return Q
+    the plane, the contact and normal-speed σ² across it (read-only: remembered)."""
+    key = (float(model.accel_psd), float(dt), *plane.normal.tolist())
+    noise = _ROLLING_NOISES.get(key)
+    if noise is None:
+        normal = plane.normal
+        keep = along_plane(plane)
+        noise = keep @ (model.Q(dt) * (ROLL_ACCEL_PSD / model.accel_psd)) @ keep
+        noise[:3, :3] += ROLL_CONTACT_SIGMA**2 * np.outer(normal, normal)
+        noise[3:, 3:] += ROLL_NORMAL_SPEED_SIGMA**2 * np.outer(normal, normal)
+        noise.setflags(write=False)
+        if len(_ROLLING_NOISES) >= _REMEMBERED:
+            _ROLLING_NOISES.clear()
+        _ROLLING_NOISES[key] = noise
+    return noise
 
 
 def forecast_track(

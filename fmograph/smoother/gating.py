@@ -14,6 +14,7 @@ import numpy as np
 from scipy.special import ndtr
 
 from factors.measurement import PinholeRig, pixel_depth_residual, predict_one
+from fmograph.smoother.compiled import measurement as compiled_measurement
 from fmograph.smoother.setup import Measurements
 
 # z-depth (m) taken for "the plane behind" where a camera ray meets no plane (an open side).
@@ -23,8 +24,6 @@ NO_BACKGROUND_DEPTH = 15.0
 _FEW_CANDIDATES = 8
 # m: a depth this near the plane behind its pixel (or within 2σ of it) may read that plane.
 ON_PLANE_MIN = 0.05
-_IDENTITY_6 = np.eye(6)
-_IDENTITY_6.setflags(write=False)
 
 
 @dataclass(frozen=True)
@@ -153,13 +152,13 @@ def kalman_update(
     x: np.ndarray, P: np.ndarray, residual: np.ndarray, H: np.ndarray, R: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """EKF update with residual = predicted − measured (Joseph form, for a symmetric PSD result)."""
-    HP = H @ P
-    S = HP @ H.T + R
-    K = np.linalg.solve(S, HP).T
-    x_new = x - K @ residual
-    I_KH = _IDENTITY_6 - K @ H
-    P_new = I_KH @ P @ I_KH.T + K @ R @ K.T
-    return x_new, 0.5 * (P_new + P_new.T)
+    return compiled_measurement.kalman_update(
+        np.asarray(x, dtype=float),
+        np.asarray(P, dtype=float),
+        np.asarray(residual, dtype=float),
+        np.ascontiguousarray(H, dtype=float),
+        np.ascontiguousarray(R, dtype=float),
+    )
 
 
 def kalman_step(
@@ -168,11 +167,17 @@ def kalman_step(
     """EKF update with candidate k of ``innov``: its pixel, and its depth only when the depth's
     own distance passes ``gate_depth``.  Returns the updated (x, P) and whether the depth was used."""
     index = int(innov.index[k])
-    use_depth = bool(np.isfinite(innov.depth_distance2[k]) and innov.depth_distance2[k] <= gate_depth)
-    rows = [0, 1, 2] if use_depth else [0, 1]
-    sigmas = [meas.pixel_sigma[index]] * 2 + ([meas.depth_sigma[index]] if use_depth else [])
-    noise = np.diag(np.square(sigmas))
-    x_new, P_new = kalman_update(x, P, innov.residual[k, rows], innov.jacobian[k, rows], noise)
+    depth_distance2 = float(innov.depth_distance2[k])
+    use_depth = isfinite(depth_distance2) and depth_distance2 <= gate_depth
+    x_new, P_new = compiled_measurement.candidate_update(
+        np.asarray(x, dtype=float),
+        np.asarray(P, dtype=float),
+        innov.residual[k],
+        innov.jacobian[k],
+        float(meas.pixel_sigma[index]),
+        float(meas.depth_sigma[index]),
+        use_depth,
+    )
     return x_new, P_new, use_depth
 
 

@@ -36,7 +36,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
-from math import isfinite, nan
+from math import nan
 from typing import Literal
 
 import numpy as np
@@ -44,6 +44,7 @@ import numpy as np
 from fmograph.camera import PixelBackground
 from fmograph.errors import InputError
 from fmograph.model import BounceEvent, Detections, DetectionVerdicts, Scene, Track
+from fmograph.smoother.compiled.warmup import warm_up
 from fmograph.smoother.filter import (
     NO_PLANE,
     TAKEOVER_CONFIDENCE_RATIO,
@@ -81,7 +82,6 @@ from fmograph.smoother.setup import (
     frame_times,
     pinhole_rig,
     prepare_measurements,
-    without_depths_beyond,
 )
 
 OnlineOutput = Literal["lagged", "filtered"]
@@ -283,10 +283,11 @@ def _depth_gate(
 
 def _best_inside_gate(innov: CandidateInnovations, options: SmootherOptions) -> int:
     """The candidate with the smallest pixel distance inside the pixel gate, or −1."""
-    inside = innov.pixel_distance2 <= options.gate_pixel
-    if not np.any(inside):
-        return -1
-    return int(np.argmin(np.where(inside, innov.pixel_distance2, np.inf)))
+    best, nearest = -1, options.gate_pixel
+    for index, distance2 in enumerate(innov.pixel_distance2.tolist()):
+        if distance2 <= options.gate_pixel and (best < 0 or distance2 < nearest):
+            best, nearest = index, distance2
+    return best
 
 
 def _follow(
@@ -420,6 +421,7 @@ class OnlineSmoother:
             model, pinhole_rig(scene), surfaces, self.options, window, reacquire_gap=self._switch_after
         )
         self._forecaster = _Forecaster(FastForecaster(model, surfaces, self.options), frame_period)
+        warm_up(self.context, self._forecaster.forecast)  # the compiled kernels, before the first frame
         # The surface depth behind each detection serves the batch smoother's depth-bleed test;
         # here only depths are checked against it, in plain floats (prepare_measurements' numpy
         # path is a third of its time per frame).
@@ -533,7 +535,6 @@ class OnlineSmoother:
             if h.confirmable(self.options) and self.context.possible(h.x, new=True)
         ]
         window_frames = self.options.confirm_window
-        track_confidence = self._track_confidence()
         if confirmed and (
             self._window is None
             # A track that has not seen the ball for a confirmation window gives way (a lone
@@ -541,7 +542,7 @@ class OnlineSmoother:
             or t - self._window.confirmed_hit_time >= self._switch_after
             # The detector is far surer of the tentative's detections (as in the batch filter).
             or max(h.confidence_in_last(window_frames) for h in confirmed)
-            >= TAKEOVER_CONFIDENCE_RATIO * track_confidence
+            >= TAKEOVER_CONFIDENCE_RATIO * self._track_confidence()
         ):
             if self._window is not None:
                 lagged.extend(self._end_track(hold=True))
@@ -565,7 +566,7 @@ class OnlineSmoother:
             fresh &= ~still
         if self._window is not None and gating.chosen >= 0:
             # Beside a track that took a detection: only candidates the detector is far surer of.
-            fresh &= meas.conf >= TAKEOVER_CONFIDENCE_RATIO * track_confidence
+            fresh &= meas.conf >= TAKEOVER_CONFIDENCE_RATIO * self._track_confidence()
         self._tentatives.extend(_seed(self.context, meas, int(i), frame, t) for i in np.flatnonzero(fresh))
         if len(self._tentatives) > self.options.max_tentative:
             self._tentatives.sort(
@@ -585,15 +586,7 @@ class OnlineSmoother:
     def _measurements(self, candidates: Detections) -> Measurements:
         if not len(candidates):
             return self._no_measurements
-        meas = prepare_measurements(candidates, self._measurement_scene, self.options)
-        if self._background is None:
-            return meas
-        surface = [
-            self._background(u, v) if isfinite(depth) else nan
-            for (u, v), depth in zip(meas.uv.tolist(), meas.depth.tolist(), strict=True)
-        ]
-        meas = replace(meas, background=np.array(surface, dtype=float))
-        return without_depths_beyond(meas, meas.background, self.options)
+        return prepare_measurements(candidates, self._measurement_scene, self.options, self._background)
 
     def _track_confidence(self) -> float:
         """Mean detector confidence of the track's detections in its last ``confirm_window`` frames."""

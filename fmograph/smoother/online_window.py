@@ -16,14 +16,13 @@ the estimates that are still inside the window.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from math import sqrt
 
 import gtsam
 import numpy as np
 
-from factors.bounce import contact_time
 from factors.gtsam_adapters import (
     bounce_factor,
     motion_factor,
@@ -34,7 +33,17 @@ from factors.gtsam_adapters import (
 )
 from factors.motion import BallisticModel
 from fmograph.model import BounceEvent
-from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise, first_contact, predict
+from fmograph.smoother.compiled import motion as compiled_motion
+from fmograph.smoother.compiled.bounce import bounce_map_of
+from fmograph.smoother.compiled.measurement import camera_residual_of
+from fmograph.smoother.filter import (
+    NO_PLANE,
+    Surfaces,
+    bounce_noise,
+    first_contact,
+    plane_contact_time,
+    predict,
+)
 from fmograph.smoother.forecast import resting_on, rolling_transition
 from fmograph.smoother.graph import ROLL_ACCEL_PSD, ROLL_CONTACT_SIGMA, ROLL_NORMAL_SPEED_SIGMA, rolling_plane
 from fmograph.smoother.options import SmootherOptions
@@ -127,12 +136,15 @@ class OnlineContext:
     # The same planes, gravity and camera axis as plain floats: the tests below run every frame
     # on one to three states, where numpy's cost per call is most of the time.
     _planes: tuple[tuple[float, float, float, float], ...] = field(init=False, repr=False)
+    _plane_array: np.ndarray = field(init=False, repr=False)  # the same (planes, 4), for compiled_motion
     gravity_magnitude: float = field(init=False, repr=False)
     _optical_axis: tuple[float, float, float, float, float, float] = field(init=False, repr=False)
     floor: int = field(init=False, repr=False)
     """The plane a ball may roll on (``graph.rolling_plane``), or NO_PLANE."""
     rolling_model: BallisticModel = field(init=False, repr=False)
     """``model`` with the white acceleration of a rolling ball (``graph.ROLL_ACCEL_PSD``)."""
+    camera_residual: Callable[..., tuple[np.ndarray, np.ndarray]] = field(init=False, repr=False)
+    """The rig's camera residual for one state, compiled (``compiled.measurement.camera_residual_of``)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "normals", self.surfaces.normals)
@@ -142,11 +154,13 @@ class OnlineContext:
             for normal, offset in zip(self.normals.tolist(), self.offsets.tolist(), strict=True)
         )
         object.__setattr__(self, "_planes", planes)
+        object.__setattr__(self, "_plane_array", np.array(planes, dtype=float).reshape(-1, 4))
         object.__setattr__(self, "gravity_magnitude", float(np.linalg.norm(self.model.gravity)))
         axis = self.rig.rotation[:, 2].tolist()  # p_cam_z = (p − t)·R[:, 2]
         object.__setattr__(self, "_optical_axis", (*axis, *self.rig.translation.tolist()))
         object.__setattr__(self, "floor", rolling_plane(self.surfaces, self.model.gravity))
         object.__setattr__(self, "rolling_model", replace(self.model, accel_psd=ROLL_ACCEL_PSD))
+        object.__setattr__(self, "camera_residual", camera_residual_of(self.rig))
 
     def rests(self, x: np.ndarray) -> bool:
         """Whether state x rests on the floor (``forecast.resting_on``): its next interval rolls."""
@@ -187,16 +201,7 @@ class OnlineContext:
 
     def near_plane(self, states: np.ndarray, dt: np.ndarray) -> np.ndarray:
         """(N,) whether each state might reach a plane within its dt (first_contact's reach test)."""
-        near = []
-        for (px, py, pz, vx, vy, vz), step in zip(states.tolist(), dt.tolist(), strict=True):
-            fall = 0.5 * self.gravity_magnitude * step * step + 1e-3
-            near.append(
-                any(
-                    nx * px + ny * py + nz * pz - offset < abs(nx * vx + ny * vy + nz * vz) * step + fall
-                    for nx, ny, nz, offset in self._planes
-                )
-            )
-        return np.array(near, dtype=bool)
+        return compiled_motion.near_planes(self._plane_array, states, dt, self.gravity_magnitude)
 
     def far_from_planes(self, x: np.ndarray, reach: float) -> bool:
         """Whether the position of state x is more than ``reach`` from every plane."""
@@ -280,6 +285,7 @@ class TrackWindow:
         self._surfaces_in_smoother: set[int] = set()  # surface keys a finished update holds
         self._released: tuple[int, np.ndarray] | None = None  # the last output (frame, state)
         self._newest: tuple[np.ndarray, np.ndarray] | None = None
+        self._estimates: dict[int, np.ndarray] = {}  # this update's, by key (``_estimate``)
         self.last_hit_frame = -1
         self.last_hit_time = float("-inf")
         # The last detection that followed another within ``context.reacquire_gap``: after a long
@@ -318,7 +324,7 @@ class TrackWindow:
         """The newest state's estimate and marginal covariance: the filtered (zero-latency) estimate."""
         if self._newest is None:
             P = self._marginal(self.newest_frame)
-            self._newest = (self._estimate(self.newest_frame), 0.5 * (P + P.T))
+            self._newest = (self._estimate(self.newest_frame).copy(), 0.5 * (P + P.T))
         return self._newest
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray, int]:
@@ -426,7 +432,7 @@ class TrackWindow:
         record = next(r for r in self._pending if r.frame == frame)
         interval = self._intervals.get(frame)
         return _estimate_row(
-            record, self.track, self._estimate(frame), P, None if interval is None else interval.event
+            record, self.track, self._estimate(frame).copy(), P, None if interval is None else interval.event
         )
 
     @property
@@ -439,11 +445,8 @@ class TrackWindow:
     def pending_bounces(self) -> tuple[BounceEvent, ...]:
         """Bounce decisions not yet output (they may still be revised)."""
         first = self._pending[0].frame if self._pending else self.newest_frame + 1
-        return tuple(
-            interval.event
-            for key, interval in sorted(self._intervals.items())
-            if interval.event is not None and key >= first
-        )
+        decided = [(key, i.event) for key, i in self._intervals.items() if i.event is not None]
+        return tuple(event for key, event in sorted(decided, key=lambda pair: pair[0]) if key >= first)
 
     def _plausible(self, record: _Frame) -> bool:
         """Whether a state may be output: not nearer the camera than its detection's box allows
@@ -484,7 +487,7 @@ class TrackWindow:
             interval = self._intervals.get(record.frame)
             plane = NO_PLANE if interval is None else interval.plane
             covariance = self._marginal(record.frame) if not steps else empty
-            state = self._estimate(record.frame)
+            state = self._estimate(record.frame).copy()
             steps.append(HistoryStep(record.frame, record.t, state, covariance, plane, record.observation))
         return steps
 
@@ -542,6 +545,7 @@ class TrackWindow:
                 str(error).strip().splitlines()[0] if str(error).strip() else "update failed"
             ) from error
         self._newest = None
+        self._estimates.clear()
         surfaces = self._surface_key.values()
         self._surfaces_in_smoother.update(key for key in batch.timestamps if key in surfaces)
         if batch.slots:
@@ -566,13 +570,23 @@ class TrackWindow:
                     ROLL_CONTACT_SIGMA,
                     ROLL_NORMAL_SPEED_SIGMA,
                     memoise=True,
+                    residual_of=compiled_motion.rolling_residual_of(
+                        context.rolling_model, interval.dt, floor
+                    ),
                 )
             )
             return
         if interval.plane == NO_PLANE:
             batch.slots.append((interval, batch.graph.size()))
             batch.graph.add(
-                motion_factor(interval.previous, interval.key, context.model, interval.dt, memoise=True)
+                motion_factor(
+                    interval.previous,
+                    interval.key,
+                    context.model,
+                    interval.dt,
+                    memoise=True,
+                    propagate=compiled_motion.motion_map(context.model, interval.dt),
+                )
             )
             return
         surface = self._surface(batch, interval.plane, t)  # may add the surface's prior to the graph
@@ -589,6 +603,7 @@ class TrackWindow:
             context.surfaces.planes[interval.plane],
             gtsam.noiseModel.Gaussian.Covariance(noise),
             memoise=True,
+            propagate=bounce_map_of(context.model, interval.dt, context.surfaces.planes[interval.plane]),
         )
         batch.slots.append((interval, batch.graph.size()))
         batch.graph.add(factor)
@@ -621,21 +636,23 @@ class TrackWindow:
                 key = self._surface_key.pop(plane)
                 self._surfaces_in_smoother.discard(key)
                 covariance = self._marginal(key)
-                self._surface_belief[plane] = (self._estimate(key), 0.5 * (covariance + covariance.T))
+                self._surface_belief[plane] = (self._estimate(key).copy(), 0.5 * (covariance + covariance.T))
                 del self._surface_used[plane]
 
     def _add_observation(self, batch: _Batch, frame: int, observation: Observation | None) -> None:
         if observation is None:
             return
         rig = self.context.rig
+        residual_of = self.context.camera_residual
         if observation.depth_used:
             measured = np.array([observation.uv[0], observation.uv[1], observation.depth])
             sigmas = np.array([observation.pixel_sigma, observation.pixel_sigma, observation.depth_sigma])
-            batch.graph.add(pixel_depth_factor(frame, rig, measured, sigmas, memoise=True))
+            factor = pixel_depth_factor(frame, rig, measured, sigmas, memoise=True, residual_of=residual_of)
         else:
             sigmas = np.array([observation.pixel_sigma, observation.pixel_sigma])
             uv = np.asarray(observation.uv, dtype=float)
-            batch.graph.add(pixel_factor(frame, rig, uv, sigmas, memoise=True))
+            factor = pixel_factor(frame, rig, uv, sigmas, memoise=True, residual_of=residual_of)
+        batch.graph.add(factor)
 
     def _revise_bounces(self) -> None:
         """Re-decide the last few intervals from the smoothed states, as the batch schedule does.
@@ -741,15 +758,15 @@ class TrackWindow:
         start = self._estimate(interval.previous) if start is None else start
         following = self._intervals.get(self._next_key(interval.key))
         span = interval.dt + (following.dt if following is not None else 0.0)
-        tau = float(contact_time(context.model, start[None, :], np.array([span]), plane)[0])
+        tau = plane_contact_time(context.model, context.surfaces, interval.plane, start, span)
         if np.isfinite(tau):
             return interval.key if tau <= interval.dt or following is None else following.key
         before = self._intervals.get(interval.previous)
         if before is not None and self._times.get(before.previous, -np.inf) >= self._oldest_kept():
             earlier = states.get(before.previous)
             earlier = self._estimate(before.previous) if earlier is None else earlier
-            tau = float(
-                contact_time(context.model, earlier[None, :], np.array([before.dt + interval.dt]), plane)[0]
+            tau = plane_contact_time(
+                context.model, context.surfaces, interval.plane, earlier, before.dt + interval.dt
             )
             if np.isfinite(tau) and tau < before.dt:
                 return before.key
@@ -781,15 +798,21 @@ class TrackWindow:
             raise WindowUpdateError(f"no marginal covariance for {key}: {str(error).strip()[:80]}") from error
 
     def _estimate(self, key: int) -> np.ndarray:
-        return np.asarray(self._smoother.calculateEstimateVector(key), dtype=float).reshape(-1)
+        """The key's current estimate, read-only: remembered until the next update (a frame asks
+        for the same few states several times)."""
+        estimate = self._estimates.get(key)
+        if estimate is None:
+            estimate = np.asarray(self._smoother.calculateEstimateVector(key), dtype=float).reshape(-1)
+            estimate.setflags(write=False)
+            self._estimates[key] = estimate
+        return estimate
 
     def _set_event(self, interval: _Interval, start: np.ndarray, end: np.ndarray) -> None:
         interval.event = None if interval.plane == NO_PLANE else self._bounce_event(interval, start, end)
 
     def _bounce_event(self, interval: _Interval, start: np.ndarray, end: np.ndarray) -> BounceEvent:
         context = self.context
-        plane = context.surfaces.planes[interval.plane]
-        tau = float(contact_time(context.model, start[None, :], np.array([interval.dt]), plane)[0])
+        tau = plane_contact_time(context.model, context.surfaces, interval.plane, start, interval.dt)
         tau = tau if np.isfinite(tau) else 0.5 * interval.dt  # a contact clipped to an interval end
         contact = context.model.propagate(start, tau)
         key = self._surface_key.get(interval.plane)
@@ -811,7 +834,7 @@ class TrackWindow:
         )
 
     def _output(self, record: _Frame) -> StateEstimate:
-        x = self._estimate(record.frame)
+        x = self._estimate(record.frame).copy()
         P = self._marginal(record.frame)
         interval = self._intervals.get(record.frame)
         bounce = None if interval is None else interval.event

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
-from math import isfinite
+from math import isfinite, nan
 
 import numpy as np
 
@@ -176,22 +177,45 @@ def size_range(
     return z - radius, sigma
 
 
-def prepare_measurements(detections: Detections, scene: Scene, options: SmootherOptions) -> Measurements:
+def prepare_measurements(
+    detections: Detections,
+    scene: Scene,
+    options: SmootherOptions,
+    surface_behind: Callable[[float, float], float] | None = None,
+) -> Measurements:
     """Undistorted pixels, σs, the court surface behind each detection, and the depths the
-    smoothers may use (those behind that surface dropped: ``without_depths_beyond``)."""
+    smoothers may use (those behind that surface dropped: ``without_depths_beyond``).
+
+    ``surface_behind``: the surface's z-depth behind one undistorted pixel (``camera.PixelBackground``),
+    asked only for the detections with a depth, in place of the scene's planes (a stream's
+    few detections a frame, where the per-pixel path is the cheaper one).
+    """
     u, v = undistort_pixels(scene.camera, detections.u, detections.v)
     box = np.fmax(detections.w, detections.h)
     box = np.where(np.isfinite(box), box, 0.0)
     pixel_sigma = np.hypot(options.pixel_sigma, options.pixel_sigma_per_box_px * box)
     depth = np.where(detections.has_depth, detections.depth, np.nan)
     depth_sigma = measurement_depth_sigma(detections, depth, options)
-    background = background_depth(scene, u, v) if scene.planes else np.full(len(detections), np.nan)
-    box_wh = np.column_stack([np.asarray(detections.w, float), np.asarray(detections.h, float)])
+    if surface_behind is not None:
+        background = np.array([
+            surface_behind(pixel_u, pixel_v) if isfinite(value) else nan
+            for pixel_u, pixel_v, value in zip(u.tolist(), v.tolist(), depth.tolist(), strict=True)
+        ], dtype=float)  # fmt: skip
+    elif scene.planes:
+        background = background_depth(scene, u, v)
+    else:
+        background = np.full(len(detections), np.nan)
+    # (np.stack and np.column_stack cost more than the rest of a frame's few rows together.)
+    count = len(detections)
+    box_wh = np.empty((count, 2))
+    box_wh[:, 0], box_wh[:, 1] = detections.w, detections.h
+    uv = np.empty((count, 2))
+    uv[:, 0], uv[:, 1] = u, v
     meas = Measurements(
-        row=np.arange(len(detections)),
+        row=np.arange(count),
         frame=np.asarray(detections.frame),
         t=np.asarray(detections.t, dtype=float),
-        uv=np.stack([u, v], axis=1),
+        uv=uv,
         depth=depth,
         pixel_sigma=pixel_sigma,
         depth_sigma=depth_sigma,
@@ -199,7 +223,7 @@ def prepare_measurements(detections: Detections, scene: Scene, options: Smoother
         background=background,
         box_wh=box_wh,
     )
-    return without_depths_beyond(meas, background, options) if scene.planes else meas
+    return without_depths_beyond(meas, background, options) if scene.planes or surface_behind else meas
 
 
 def without_depths_beyond(meas: Measurements, surface: np.ndarray, options: SmootherOptions) -> Measurements:
