@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 from math import exp, isfinite, sqrt
 
 import numpy as np
@@ -19,7 +19,7 @@ from factors.measurement import PinholeRig
 from factors.motion import BallisticModel
 from fmograph.camera import first_plane_depth
 from fmograph.smoother.compiled import bounce as compiled_bounce
-from fmograph.smoother.compiled import motion as compiled_motion
+from fmograph.smoother.compiled import forecast as compiled_forecast
 from fmograph.smoother.gating import NO_BACKGROUND_DEPTH, assign_nearest, candidate_innovations, kalman_step
 from fmograph.smoother.options import SmootherOptions
 from fmograph.smoother.setup import Measurements
@@ -69,6 +69,16 @@ class Surfaces:
         return tuple(geometry)
 
     @cached_property
+    def bounce_parts(self) -> np.ndarray:
+        """(planes, 4, 3, 3) the parts of ``bounce_geometry``, stacked."""
+        return np.array([parts for _, _, parts in self.bounce_geometry]).reshape(-1, 4, 3, 3)
+
+    @cached_property
+    def coefficients(self) -> tuple[np.ndarray, np.ndarray]:
+        """(restitution, friction) per plane as float arrays."""
+        return np.asarray(self.restitution, dtype=float), np.asarray(self.friction, dtype=float)
+
+    @cached_property
     def contact_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """For ``compiled_bounce.first_contact``: (planes, 4) normal and offset, (planes, 2, 3) extents
         (zeros where none) and (planes,) whether each plane has one."""
@@ -99,7 +109,7 @@ def first_contact(model: BallisticModel, surfaces: Surfaces, x: np.ndarray, dt: 
             planes,
             extents,
             has_extent,
-            np.array(x, dtype=float),
+            np.array(x, dtype=float, order="C"),
             dt,
             single_substep_count(dt, model.max_step),
         )
@@ -129,7 +139,7 @@ def plane_contact_time(
         compiled_bounce.contact_time(
             np.array(model._constants),
             model.max_step,
-            np.array(x, dtype=float),
+            np.array(x, dtype=float, order="C"),
             dt,
             single_substep_count(dt, model.max_step),
             planes[plane, :3].copy(),
@@ -138,6 +148,22 @@ def plane_contact_time(
             bool(has_extent[plane]),
         )
     )
+
+
+@lru_cache(maxsize=16)
+def bounce_sigmas(options: SmootherOptions) -> np.ndarray:
+    """The options' bounce velocity σ (absolute, relative to the speed), restitution σ² and
+    friction σ², as the compiled steps take them (read-only)."""
+    sigmas = np.array(
+        [
+            options.bounce_velocity_sigma,
+            options.bounce_velocity_sigma_relative,
+            options.restitution_sigma**2,
+            options.friction_sigma**2,
+        ]
+    )
+    sigmas.setflags(write=False)
+    return sigmas
 
 
 def bounce_noise(x_contact_speed: float, options: SmootherOptions) -> float:
@@ -155,14 +181,29 @@ def predict(
     options: SmootherOptions,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Propagate a state and its covariance by ``dt`` through at most one bounce."""
+    if isfinite(dt):
+        # The steps below in one compiled call, with the same bits but for the covariance's
+        # rounding (every frame for the track and each tentative, ~30 µs in Python floats).
+        planes, extents, has_extent = surfaces.contact_arrays
+        x_new, P_new, plane = compiled_forecast.predict_step(
+            np.array(model._constants),
+            model.max_step,
+            planes,
+            extents,
+            has_extent,
+            surfaces.bounce_parts,
+            surfaces.coefficients[0],
+            surfaces.coefficients[1],
+            model.Q(dt),
+            bounce_sigmas(options),
+            np.array(x, dtype=float, order="C"),
+            np.array(P, dtype=float, order="C"),
+            dt,
+            single_substep_count(dt, model.max_step),
+        )
+        return x_new, P_new, int(plane)
     plane, _ = first_contact(model, surfaces, x, dt)
-    if plane == NO_PLANE and isfinite(dt):
-        # propagate_with_jacobians' bits, compiled (~15 µs a call in Python floats, every frame).
-        count = single_substep_count(dt, model.max_step)
-        constants = np.array(model._constants)
-        x_new, F = compiled_motion.motion_step(constants, np.array(x, dtype=float), dt, count)
-        Q = model.Q(dt)
-    elif plane == NO_PLANE:
+    if plane == NO_PLANE:
         x_new, F, _ = model.propagate_with_jacobians(x, dt)
         Q = model.Q(dt)
     else:
@@ -190,7 +231,7 @@ def bounce_transition(
     normal, offset, parts = surfaces.bounce_geometry[plane]
     return compiled_bounce.bounce_step(
         np.array(model._constants),
-        np.array(x, dtype=float),
+        np.array(x, dtype=float, order="C"),
         dt / count,
         count,
         normal,

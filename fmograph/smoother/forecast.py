@@ -89,7 +89,7 @@ def rolling_transition(
         compiled_motion.rolling_constants(model, plane),
         plane.normal,
         plane.offset,
-        np.array(state, dtype=float),
+        np.array(state, dtype=float, order="C"),
         dt,
         single_substep_count(dt, model.max_step),
     )

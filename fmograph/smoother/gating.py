@@ -153,9 +153,9 @@ def kalman_update(
 ) -> tuple[np.ndarray, np.ndarray]:
     """EKF update with residual = predicted − measured (Joseph form, for a symmetric PSD result)."""
     return compiled_measurement.kalman_update(
-        np.asarray(x, dtype=float),
-        np.asarray(P, dtype=float),
-        np.asarray(residual, dtype=float),
+        np.ascontiguousarray(x, dtype=float),
+        np.ascontiguousarray(P, dtype=float),
+        np.ascontiguousarray(residual, dtype=float),
         np.ascontiguousarray(H, dtype=float),
         np.ascontiguousarray(R, dtype=float),
     )
@@ -170,8 +170,8 @@ def kalman_step(
     depth_distance2 = float(innov.depth_distance2[k])
     use_depth = isfinite(depth_distance2) and depth_distance2 <= gate_depth
     x_new, P_new = compiled_measurement.candidate_update(
-        np.asarray(x, dtype=float),
-        np.asarray(P, dtype=float),
+        np.ascontiguousarray(x, dtype=float),
+        np.ascontiguousarray(P, dtype=float),
         innov.residual[k],
         innov.jacobian[k],
         float(meas.pixel_sigma[index]),

@@ -21,7 +21,7 @@ from factors.bounce import ContactPlane
 from factors.motion import BallisticModel
 from fmograph.smoother.compiled import forecast as compiled_forecast
 from fmograph.smoother.compiled.motion import rolling_constants
-from fmograph.smoother.filter import NO_PLANE, Surfaces
+from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_sigmas
 from fmograph.smoother.forecast import Forecast, resting_on, rolling_noise
 from fmograph.smoother.graph import rolling_plane
 from fmograph.smoother.options import SmootherOptions
@@ -36,24 +36,10 @@ class FastForecaster:
     options: SmootherOptions
     _constants: np.ndarray = field(init=False, repr=False)  # gravity (3) and drag k
     _floor: ContactPlane | None = field(init=False, repr=False)  # the plane a ball may roll on
-    # For compiled_forecast.forecast_path: per plane its bounce parts, restitution and friction, and
-    # the options' bounce σs.
-    _parts: np.ndarray = field(init=False, repr=False)
-    _restitution: np.ndarray = field(init=False, repr=False)
-    _friction: np.ndarray = field(init=False, repr=False)
-    _bounce_sigmas: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         constants = [*self.model.gravity.tolist(), float(self.model.drag)]
         object.__setattr__(self, "_constants", np.array(constants))
-        geometry = self.surfaces.bounce_geometry
-        object.__setattr__(self, "_parts", np.array([parts for _, _, parts in geometry]).reshape(-1, 4, 3, 3))
-        object.__setattr__(self, "_restitution", np.asarray(self.surfaces.restitution, dtype=float))
-        object.__setattr__(self, "_friction", np.asarray(self.surfaces.friction, dtype=float))
-        options = self.options
-        sigmas = [options.bounce_velocity_sigma, options.bounce_velocity_sigma_relative,
-                  options.restitution_sigma**2, options.friction_sigma**2]  # fmt: skip
-        object.__setattr__(self, "_bounce_sigmas", np.array(sigmas, dtype=float))
         floor = rolling_plane(self.surfaces, self.model.gravity)
         object.__setattr__(self, "_floor", None if floor == NO_PLANE else self.surfaces.planes[floor])
 
@@ -71,13 +57,12 @@ class FastForecaster:
             planes,
             extents,
             has_extent,
-            self._parts,
-            self._restitution,
-            self._friction,
+            self.surfaces.bounce_parts,
+            *self.surfaces.coefficients,
             self.model.Q(step),
-            self._bounce_sigmas,
-            np.array(state, dtype=float),
-            np.asarray(covariance, dtype=float),
+            bounce_sigmas(self.options),
+            np.array(state, dtype=float, order="C"),
+            np.array(covariance, dtype=float, order="C"),
             step,
             single_substep_count(step, self.model.max_step),
             steps,
@@ -96,8 +81,8 @@ class FastForecaster:
             floor.normal,
             floor.offset,
             rolling_noise(self.model, floor, step),
-            np.array(state, dtype=float),
-            np.asarray(covariance, dtype=float),
+            np.array(state, dtype=float, order="C"),
+            np.array(covariance, dtype=float, order="C"),
             step,
             single_substep_count(step, self.model.max_step),
             steps,

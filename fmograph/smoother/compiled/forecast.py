@@ -1,4 +1,5 @@
-"""A whole forecast in one call: the ballistic path through bounces, or a ball rolling on the floor."""
+"""The filter's prediction and a whole forecast in one call each: the ballistic path through
+bounces, or a ball rolling on the floor."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import numpy as np
 
 from fmograph.smoother.compiled import JIT
 from fmograph.smoother.compiled.bounce import bounce_step, first_contact
-from fmograph.smoother.compiled.motion import mul6, rk4, rk4_jacobian, roll_step_into
+from fmograph.smoother.compiled.motion import motion_step, mul6, rk4, rk4_jacobian, roll_step_into
 
 
 @numba.njit(**JIT)
@@ -178,3 +179,53 @@ def _symmetrise(matrix: np.ndarray) -> None:
     for row in range(6):
         for col in range(row + 1, 6):
             matrix[row, col] = matrix[col, row] = 0.5 * (matrix[row, col] + matrix[col, row])
+
+
+@numba.njit(**JIT)
+def predict_step(
+    constants: np.ndarray,
+    max_step: float,
+    planes: np.ndarray,
+    extents: np.ndarray,
+    has_extent: np.ndarray,
+    parts: np.ndarray,
+    restitution: np.ndarray,
+    friction: np.ndarray,
+    noise: np.ndarray,
+    bounce_sigmas: np.ndarray,
+    x: np.ndarray,
+    P: np.ndarray,
+    dt: float,
+    count: int,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """``filter.predict`` for a finite dt (``count`` RK4 substeps): the first plane met within dt
+    (none for dt ≤ 0), the motion or bounce step, and F P Fᵀ + Q symmetrised; arguments as
+    ``forecast_path``'s.  Returns (next state, its covariance, the plane or −1)."""
+    plane = -1
+    if dt > 0.0:
+        plane, _ = first_contact(constants, max_step, planes, extents, has_extent, x, dt, count)
+    if plane < 0:
+        x_new, F = motion_step(constants, x, dt, count)
+        step_noise = noise
+    else:
+        speed = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
+        sigma = bounce_sigmas[0] + bounce_sigmas[1] * speed
+        x_new, F, step_noise = bounce_step(
+            constants,
+            x,
+            dt / count,
+            count,
+            planes[plane, :3].copy(),
+            planes[plane, 3],
+            parts[plane],
+            restitution[plane],
+            friction[plane],
+            noise,
+            sigma * sigma,
+            bounce_sigmas[2],
+            bounce_sigmas[3],
+        )
+    covariance = np.empty((6, 6))
+    _carry(F, P, step_noise, np.empty((6, 6)), covariance)
+    _symmetrise(covariance)
+    return x_new, covariance, plane

@@ -15,7 +15,7 @@ import numpy as np
 from fmograph.smoother.compiled.bounce import bounce_map_of
 from fmograph.smoother.compiled.measurement import candidate_update
 from fmograph.smoother.compiled.motion import motion_map, rolling_residual_of
-from fmograph.smoother.filter import NO_PLANE, plane_contact_time, predict
+from fmograph.smoother.filter import NO_PLANE, first_contact, plane_contact_time, predict
 from fmograph.smoother.forecast import rolling_transition
 from fmograph.smoother.gating import kalman_update
 from fmograph.smoother.online_forecast import FastForecaster
@@ -48,6 +48,7 @@ def warm_up(context: OnlineContext, forecaster: FastForecaster) -> None:
         predict(model, surfaces, towards, covariance, dt, options)
         forecaster(towards, covariance, 0.0, 0.2, dt)
         plane_contact_time(model, surfaces, index, towards, dt)
+        first_contact(model, surfaces, towards, dt)
         bounce_map_of(model, dt, plane)(towards, 0.8, 0.1)
     if context.floor != NO_PLANE:
         floor = surfaces.planes[context.floor]
