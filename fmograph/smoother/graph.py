@@ -23,7 +23,7 @@ import numpy as np
 from factors.bounce import contact_time
 from factors.magnus import magnus_increment
 from factors.measurement import PinholeRig, pixel_depth_residual
-from factors.motion import BallisticModel
+from factors.motion import FEW_ROWS, BallisticModel
 from factors.residuals import (
     bounce_residual,
     contact_gap_residual,
@@ -33,6 +33,7 @@ from factors.residuals import (
 )
 from factors.rolling import NORMAL_ROWS
 from fmograph.smoother import banded
+from fmograph.smoother.compiled import bounce as compiled_bounce
 from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise
 from fmograph.smoother.options import SmootherOptions
 
@@ -276,7 +277,9 @@ def linearise(
     bounce_planes = planes[kinds == BOUNCE]
     for plane in np.unique(bounce_planes) if bounce_planes.size else ():
         sel = np.flatnonzero((kinds == BOUNCE) & (planes == plane))
-        res, J_i, J_j, J_e, J_mu, J_k = bounce_residual(
+        # A few rows go row by row (factors' one-row path, compiled: the same bits).
+        few = sel.size <= FEW_ROWS and bool(np.all(np.isfinite(dt[sel]) & (dt[sel] > 0)))
+        res, J_i, J_j, J_e, J_mu, J_k = (compiled_bounce.bounce_residual if few else bounce_residual)(
             model,
             states[sel],
             states[sel + 1],

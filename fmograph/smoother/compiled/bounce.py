@@ -98,9 +98,9 @@ def bounce_map(
     parts: np.ndarray,
     restitution: float,
     friction: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The bounce map over ``count`` substeps on a plane: (next state, d next/d x, d next/d e,
-    d next/d μ).  ``factors._single.bounce``'s arithmetic operation for operation (the bits of
+    d next/d μ, d next/d drag).  ``factors._single.bounce``'s arithmetic operation for operation (the bits of
     ``factors.bounce.propagate_bounce_with_jacobians`` for one row).
 
     ``parts`` (4, 3, 3): n̂n̂ᵀ, I − n̂n̂ᵀ, d R/d e and d R/d μ (``factors._single.PlaneData``).
@@ -149,7 +149,11 @@ def bounce_map(
         for col in range(6):
             plain = (1.0 if row == col else 0.0) if col < 3 else columns[col - 3, row]
             jacobian[row, col] = plain + columns[4, row] * d_tau[col]
-    return state, jacobian, columns[5].copy(), columns[6].copy()
+    d_tau_d_drag = inverse_rate * dot3(normal, contact_columns[3], 0)
+    d_drag = np.empty(6)
+    for row in range(6):
+        d_drag[row] = columns[3, row] + columns[4, row] * d_tau_d_drag
+    return state, jacobian, columns[5].copy(), columns[6].copy(), d_drag
 
 
 @numba.njit(**JIT)
@@ -171,7 +175,7 @@ def bounce_step(
     """One step through a bounce (``bounce_map``): (next state, d next/d x, the step's noise) —
     the noise of ``filter.bounce_transition``: ``noise`` (the motion's Q) + ``bounce_variance`` on
     the velocity + the surface parameters' variances through d next/d e and d next/d μ."""
-    state, jacobian, d_restitution, d_friction = bounce_map(
+    state, jacobian, d_restitution, d_friction, _ = bounce_map(
         constants, x, substep, count, normal, offset, parts, restitution, friction
     )
     total = noise.copy()
@@ -202,9 +206,48 @@ def bounce_map_of(
     def propagate(
         x: np.ndarray, restitution: float, friction: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        return bounce_map(constants, x, substep, count, normal, data.offset, parts, restitution, friction)
+        return bounce_map(constants, x, substep, count, normal, data.offset, parts, restitution, friction)[:4]
 
     return propagate
+
+
+def bounce_residual(
+    model: BallisticModel,
+    x_i: np.ndarray,
+    x_j: np.ndarray,
+    dt: np.ndarray,
+    plane: ContactPlane,
+    restitution: float,
+    friction: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``factors.residuals.bounce_residual`` for (N, 6) pairs with finite dt > 0, row by row through
+    ``bounce_map``: the same bits as its one-row path (which factors takes for a few rows), at a
+    fraction of its cost.  (r, J_i, J_j, J_restitution, J_friction, J_drag)."""
+    rows = x_i.shape[0]
+    residual = np.empty((rows, 6))
+    d_start = np.empty((rows, 6, 6))
+    d_end = np.broadcast_to(np.eye(6), (rows, 6, 6)).copy()
+    d_e, d_mu, d_k = np.empty((rows, 6)), np.empty((rows, 6)), np.empty((rows, 6))
+    constants = np.array(model._constants)
+    data = plane._data
+    normal = np.array(data.normal)
+    parts = np.array([data.normal_part, data.tangent_part, data.d_restitution, data.d_friction])
+    for row, step in enumerate(np.asarray(dt, dtype=float).tolist()):
+        count = single_substep_count(step, model.max_step)
+        predicted, jacobian, e_column, mu_column, drag_column = bounce_map(
+            constants,
+            np.array(x_i[row], dtype=float, order="C"),
+            step / count,
+            count,
+            normal,
+            data.offset,
+            parts,
+            float(restitution),
+            float(friction),
+        )
+        residual[row] = x_j[row] - predicted
+        d_start[row], d_e[row], d_mu[row], d_k[row] = -jacobian, -e_column, -mu_column, -drag_column
+    return residual, d_start, d_end, d_e, d_mu, d_k
 
 
 _REACH_MARGIN = 1e-3  # m: factors.bounce's
