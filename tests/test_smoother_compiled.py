@@ -381,3 +381,21 @@ def test_the_compiled_bounce_residual_is_the_factors_one_row_path_bit_for_bit() 
     for mine, theirs in zip(ours, expected, strict=True):
         np.testing.assert_array_equal(mine, theirs)
     assert np.abs(expected[3]).max() > 0.1  # the rows bounce: restitution matters
+
+
+@pytest.mark.parametrize("rows", [3, 60])
+def test_the_compiled_motion_residual_is_the_factors_one_bit_for_bit(rows: int) -> None:
+    """``compiled.motion.motion_residual`` (the batch's motion intervals) against
+    ``factors.residuals.motion_residual``: its one-row path (a few rows) and its batched numpy
+    path (many, substep counts mixed) give the same bits."""
+    from factors.residuals import motion_residual
+
+    model = BallisticModel(gravity=np.array([0.0, 0.0, -9.81]), drag=0.0194, max_step=1 / 120)
+    rng = np.random.default_rng(9)
+    x_i = np.c_[rng.normal(0.0, 2.0, (rows, 3)), rng.normal(0.0, 15.0, (rows, 3))]
+    dt = rng.choice([1 / 60, 1 / 30, 0.004, 0.05], rows)
+    x_j = model.propagate(x_i, dt) + rng.normal(0.0, 0.01, (rows, 6))
+    expected = motion_residual(model, x_i, x_j, dt)
+    ours = compiled_motion.motion_residual(model, x_i, x_j, dt)
+    for mine, theirs in zip(ours, expected, strict=True):
+        np.testing.assert_array_equal(mine, theirs)

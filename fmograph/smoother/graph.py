@@ -34,6 +34,7 @@ from factors.residuals import (
 from factors.rolling import NORMAL_ROWS
 from fmograph.smoother import banded
 from fmograph.smoother.compiled import bounce as compiled_bounce
+from fmograph.smoother.compiled import motion as compiled_motion
 from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise
 from fmograph.smoother.options import SmootherOptions
 
@@ -257,7 +258,10 @@ def linearise(
     # (hit rows keep W = I: their σ is applied here and their velocity rows stay zero).
     motion = np.flatnonzero(kinds == MOTION)
     if motion.size:
-        res, J_i, J_j, J_k = motion_residual(model, states[motion], states[motion + 1], dt[motion])
+        # Row by row through the compiled motion map (the same bits as factors' batched path).
+        finite = bool(np.all(np.isfinite(dt[motion]) & (dt[motion] > 0)))
+        residual_of = compiled_motion.motion_residual if finite else motion_residual
+        res, J_i, J_j, J_k = residual_of(model, states[motion], states[motion + 1], dt[motion])
         pair_A_i[motion] = J_i
         pair_A_j[motion] = J_j
         pair_A_drag[motion] = J_k

@@ -403,3 +403,51 @@ def near_planes(
                 near[row] = True
                 break
     return near
+
+
+@numba.njit(**JIT)
+def motion_rows(
+    constants: np.ndarray, states: np.ndarray, dt: np.ndarray, counts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``BallisticModel.propagate_with_jacobians`` for (N, 6) states, each over its dt in its
+    ``counts`` uniform substeps: (next states, d next/d x (N, 6, 6), d next/d drag (N, 6)), the
+    bits of ``factors._single.propagate_with_tangent`` (and so of the batched numpy path) row by row."""
+    rows = states.shape[0]
+    out = np.empty((rows, 6))
+    jacobians = np.zeros((rows, 6, 6))
+    d_drag = np.empty((rows, 6))
+    columns = np.empty((4, 6))
+    kinds = np.array([PLAIN, PLAIN, PLAIN, DRAG])
+    state = np.empty(6)
+    for row in range(rows):
+        count = counts[row]
+        h = dt[row] / count
+        w = 1.0 / count
+        columns[:] = 0.0
+        columns[0, 3] = columns[1, 4] = columns[2, 5] = 1.0
+        state[:] = states[row]
+        for _ in range(count):
+            rk4_tangent(constants, state, h, w, columns, kinds, 4, state, columns)
+        out[row] = state
+        for axis in range(6):
+            if axis < 3:
+                jacobians[row, axis, axis] = 1.0
+            for col in range(3):
+                jacobians[row, axis, 3 + col] = columns[col, axis]
+            d_drag[row, axis] = columns[3, axis]
+    return out, jacobians, d_drag
+
+
+def motion_residual(
+    model: BallisticModel, x_i: np.ndarray, x_j: np.ndarray, dt: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``factors.residuals.motion_residual`` for (N, 6) pairs with finite dt > 0, compiled: the
+    same bits.  (r, J_i, J_j, J_drag)."""
+    times = np.ascontiguousarray(dt, dtype=float)
+    counts = np.array([single_substep_count(step, model.max_step) for step in times.tolist()], dtype=np.int64)
+    predicted, d_state, d_drag = motion_rows(
+        np.array(model._constants), np.ascontiguousarray(x_i, dtype=float), times, counts
+    )
+    rows = predicted.shape[0]
+    identities = np.broadcast_to(np.eye(6), (rows, 6, 6)).copy()
+    return np.asarray(x_j, dtype=float) - predicted, -d_state, identities, -d_drag
