@@ -59,14 +59,8 @@ class Surfaces:
 
     @cached_property
     def bounce_geometry(self) -> tuple[tuple[np.ndarray, float, np.ndarray], ...]:
-        """Per plane (normal, offset, parts) for ``compiled_bounce.bounce_step``: parts (4, 3, 3) are
-        the n̂n̂ᵀ, I − n̂n̂ᵀ, d R/d e and d R/d μ of ``factors._single.PlaneData``."""
-        geometry = []
-        for plane in self.planes:
-            data = plane._data
-            parts = np.array([data.normal_part, data.tangent_part, data.d_restitution, data.d_friction])
-            geometry.append((np.array(data.normal), float(data.offset), parts))
-        return tuple(geometry)
+        """Per plane (normal, offset, parts) for ``compiled_bounce.bounce_step`` (``plane_parts``)."""
+        return tuple(compiled_bounce.plane_parts(plane) for plane in self.planes)
 
     @cached_property
     def bounce_parts(self) -> np.ndarray:

@@ -283,9 +283,9 @@ def _depth_gate(
 
 def _best_inside_gate(innov: CandidateInnovations, options: SmootherOptions) -> int:
     """The candidate with the smallest pixel distance inside the pixel gate, or −1."""
-    best, nearest = -1, options.gate_pixel
+    best, nearest = -1, np.inf
     for index, distance2 in enumerate(innov.pixel_distance2.tolist()):
-        if distance2 <= options.gate_pixel and (best < 0 or distance2 < nearest):
+        if distance2 <= options.gate_pixel and distance2 < nearest:
             best, nearest = index, distance2
     return best
 

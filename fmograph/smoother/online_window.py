@@ -136,7 +136,6 @@ class OnlineContext:
     # The same planes, gravity and camera axis as plain floats: the tests below run every frame
     # on one to three states, where numpy's cost per call is most of the time.
     _planes: tuple[tuple[float, float, float, float], ...] = field(init=False, repr=False)
-    _plane_array: np.ndarray = field(init=False, repr=False)  # the same (planes, 4), for compiled_motion
     gravity_magnitude: float = field(init=False, repr=False)
     _optical_axis: tuple[float, float, float, float, float, float] = field(init=False, repr=False)
     floor: int = field(init=False, repr=False)
@@ -154,7 +153,6 @@ class OnlineContext:
             for normal, offset in zip(self.normals.tolist(), self.offsets.tolist(), strict=True)
         )
         object.__setattr__(self, "_planes", planes)
-        object.__setattr__(self, "_plane_array", np.array(planes, dtype=float).reshape(-1, 4))
         object.__setattr__(self, "gravity_magnitude", float(np.linalg.norm(self.model.gravity)))
         axis = self.rig.rotation[:, 2].tolist()  # p_cam_z = (p − t)·R[:, 2]
         object.__setattr__(self, "_optical_axis", (*axis, *self.rig.translation.tolist()))
@@ -201,7 +199,8 @@ class OnlineContext:
 
     def near_plane(self, states: np.ndarray, dt: np.ndarray) -> np.ndarray:
         """(N,) whether each state might reach a plane within its dt (first_contact's reach test)."""
-        return compiled_motion.near_planes(self._plane_array, states, dt, self.gravity_magnitude)
+        planes = self.surfaces.contact_arrays[0]  # the same planes as (planes, 4) normal, offset
+        return compiled_motion.near_planes(planes, states, dt, self.gravity_magnitude)
 
     def far_from_planes(self, x: np.ndarray, reach: float) -> bool:
         """Whether the position of state x is more than ``reach`` from every plane."""

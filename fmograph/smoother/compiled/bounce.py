@@ -10,10 +10,10 @@ import numpy as np
 
 from factors import _single
 from factors._batch import single_substep_count
-from factors.bounce import ContactPlane
+from factors.bounce import _REACH_MARGIN, _REACH_STABILITY, ContactPlane
 from factors.motion import BallisticModel
 from fmograph.smoother.compiled import JIT
-from fmograph.smoother.compiled.motion import DRAG, PLAIN, TIME, dot3, rk4, rk4_tangent
+from fmograph.smoother.compiled.motion import DRAG, PLAIN, TIME, dot3, rk4, rk4_tangent, within_reach
 
 
 @numba.njit(**JIT)
@@ -190,6 +190,14 @@ def bounce_step(
     return state, jacobian, total
 
 
+def plane_parts(plane: ContactPlane) -> tuple[np.ndarray, float, np.ndarray]:
+    """The plane as the bounce kernels take it: (normal, offset, parts), parts (4, 3, 3) the
+    n̂n̂ᵀ, I − n̂n̂ᵀ, d R/d e and d R/d μ of ``factors._single.PlaneData``."""
+    data = plane._data
+    parts = np.array([data.normal_part, data.tangent_part, data.d_restitution, data.d_friction])
+    return np.array(data.normal), float(data.offset), parts
+
+
 def bounce_map_of(
     model: BallisticModel, dt: float, plane: ContactPlane
 ) -> Callable[[np.ndarray, float, float], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
@@ -198,15 +206,13 @@ def bounce_map_of(
     ``propagate``."""
     constants = np.array(model._constants)
     count = single_substep_count(dt, model.max_step)
-    data = plane._data
-    normal = np.array(data.normal)
-    parts = np.array([data.normal_part, data.tangent_part, data.d_restitution, data.d_friction])
+    normal, offset, parts = plane_parts(plane)
     substep = dt / count
 
     def propagate(
         x: np.ndarray, restitution: float, friction: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        return bounce_map(constants, x, substep, count, normal, data.offset, parts, restitution, friction)[:4]
+        return bounce_map(constants, x, substep, count, normal, offset, parts, restitution, friction)[:4]
 
     return propagate
 
@@ -229,9 +235,7 @@ def bounce_residual(
     d_end = np.broadcast_to(np.eye(6), (rows, 6, 6)).copy()
     d_e, d_mu, d_k = np.empty((rows, 6)), np.empty((rows, 6)), np.empty((rows, 6))
     constants = np.array(model._constants)
-    data = plane._data
-    normal = np.array(data.normal)
-    parts = np.array([data.normal_part, data.tangent_part, data.d_restitution, data.d_friction])
+    normal, offset, parts = plane_parts(plane)
     for row, step in enumerate(np.asarray(dt, dtype=float).tolist()):
         count = single_substep_count(step, model.max_step)
         predicted, jacobian, e_column, mu_column, drag_column = bounce_map(
@@ -240,7 +244,7 @@ def bounce_residual(
             step / count,
             count,
             normal,
-            data.offset,
+            offset,
             parts,
             float(restitution),
             float(friction),
@@ -248,12 +252,6 @@ def bounce_residual(
         residual[row] = x_j[row] - predicted
         d_start[row], d_e[row], d_mu[row], d_k[row] = -jacobian, -e_column, -mu_column, -drag_column
     return residual, d_start, d_end, d_e, d_mu, d_k
-
-
-_REACH_MARGIN = 1e-3  # m: factors.bounce's
-
-
-_REACH_STABILITY = 0.1
 
 
 @numba.njit(**JIT)
@@ -309,17 +307,22 @@ def first_contact(
 ) -> tuple[int, float]:
     """``filter.first_contact`` for a finite dt > 0: the plane ((planes, 4): normal, offset) the
     ball meets first within dt (−1 if none) and when; planes beyond the reach test are skipped."""
-    px, py, pz, vx, vy, vz = x[0], x[1], x[2], x[3], x[4], x[5]
     gx, gy, gz = constants[0], constants[1], constants[2]
     fall = 0.5 * sqrt(gx * gx + gy * gy + gz * gz) * dt * dt + 1e-3
     best_plane, best_tau = -1, np.inf
     for plane in range(planes.shape[0]):
-        nx, ny, nz, offset = planes[plane, 0], planes[plane, 1], planes[plane, 2], planes[plane, 3]
-        distance = nx * px + ny * py + nz * pz - offset
-        if not distance < abs(nx * vx + ny * vy + nz * vz) * dt + fall:
+        if not within_reach(planes, plane, x, dt, fall):
             continue
         tau = contact_time(
-            constants, max_step, x, dt, count, planes[plane, :3], offset, extents[plane], has_extent[plane]
+            constants,
+            max_step,
+            x,
+            dt,
+            count,
+            planes[plane, :3],
+            planes[plane, 3],
+            extents[plane],
+            has_extent[plane],
         )
         if np.isfinite(tau) and 0.0 <= tau <= dt and tau < best_tau:
             best_plane, best_tau = plane, tau

@@ -10,13 +10,7 @@ import numpy as np
 
 from fmograph.smoother.compiled import JIT
 from fmograph.smoother.compiled.bounce import bounce_step, first_contact
-from fmograph.smoother.compiled.motion import motion_step, mul6, rk4, rk4_jacobian, roll_step_into
-
-
-@numba.njit(**JIT)
-def _distance(planes: np.ndarray, plane: int, s: np.ndarray) -> float:
-    """``normal·p − offset`` in the order of ``factors._single.signed_distance``."""
-    return ((s[0] * planes[plane, 0] + s[1] * planes[plane, 1]) + s[2] * planes[plane, 2]) - planes[plane, 3]
+from fmograph.smoother.compiled.motion import dot3, motion_step, mul6, rk4, rk4_jacobian, roll_step_into
 
 
 @numba.njit(**JIT)
@@ -66,7 +60,7 @@ def forecast_path(
     before = np.empty(count)
     crossed = np.zeros(count, dtype=np.bool_)
     for plane in range(count):
-        before[plane] = _distance(planes, plane, node)
+        before[plane] = dot3(planes[plane], node, 0) - planes[plane, 3]
     for index in range(steps):
         step_start[:] = node
         crossed[:] = False
@@ -80,7 +74,7 @@ def forecast_path(
             rk4(constants, node, h, following)
             node[:] = following
             for plane in range(count):
-                after = _distance(planes, plane, node)
+                after = dot3(planes[plane], node, 0) - planes[plane, 3]
                 if before[plane] >= 0.0 and after < 0.0:
                     crossed[plane] = True
                 before[plane] = after
@@ -97,31 +91,16 @@ def forecast_path(
                 constants, max_step, planes, extents, has_extent, step_start, step, substeps
             )
         if bounce >= 0:
-            speed = sqrt(
-                step_start[3] * step_start[3] + step_start[4] * step_start[4] + step_start[5] * step_start[5]
-            )
-            sigma = bounce_sigmas[0] + bounce_sigmas[1] * speed
-            bounced, jacobian, total = bounce_step(
-                constants,
-                step_start,
-                h,
+            bounced, jacobian, total = _bounce_on(
+                bounce, constants, planes, parts, restitution, friction, noise, bounce_sigmas, step_start, h,
                 substeps,
-                planes[bounce, :3].copy(),
-                planes[bounce, 3],
-                parts[bounce],
-                restitution[bounce],
-                friction[bounce],
-                noise,
-                sigma * sigma,
-                bounce_sigmas[2],
-                bounce_sigmas[3],
-            )
+            )  # fmt: skip
             node[:] = bounced
             F[:] = jacobian
             step_noise[:] = total
             entered[index] = bounce
             for plane in range(count):
-                before[plane] = _distance(planes, plane, node)
+                before[plane] = dot3(planes[plane], node, 0) - planes[plane, 3]
         else:
             step_noise[:] = noise
         states[index] = node
@@ -208,24 +187,44 @@ def predict_step(
         x_new, F = motion_step(constants, x, dt, count)
         step_noise = noise
     else:
-        speed = sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
-        sigma = bounce_sigmas[0] + bounce_sigmas[1] * speed
-        x_new, F, step_noise = bounce_step(
-            constants,
-            x,
-            dt / count,
-            count,
-            planes[plane, :3].copy(),
-            planes[plane, 3],
-            parts[plane],
-            restitution[plane],
-            friction[plane],
-            noise,
-            sigma * sigma,
-            bounce_sigmas[2],
-            bounce_sigmas[3],
+        x_new, F, step_noise = _bounce_on(
+            plane, constants, planes, parts, restitution, friction, noise, bounce_sigmas, x, dt / count, count
         )
     covariance = np.empty((6, 6))
     _carry(F, P, step_noise, np.empty((6, 6)), covariance)
     _symmetrise(covariance)
     return x_new, covariance, plane
+
+
+@numba.njit(**JIT)
+def _bounce_on(
+    plane: int,
+    constants: np.ndarray,
+    planes: np.ndarray,
+    parts: np.ndarray,
+    restitution: np.ndarray,
+    friction: np.ndarray,
+    noise: np.ndarray,
+    bounce_sigmas: np.ndarray,
+    x: np.ndarray,
+    substep: float,
+    count: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``bounce_step`` on ``plane`` from x, with the bounce's velocity variance at x's speed
+    (``filter.bounce_noise``); arguments as ``forecast_path``'s."""
+    sigma = bounce_sigmas[0] + bounce_sigmas[1] * sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
+    return bounce_step(
+        constants,
+        x,
+        substep,
+        count,
+        planes[plane, :3].copy(),
+        planes[plane, 3],
+        parts[plane],
+        restitution[plane],
+        friction[plane],
+        noise,
+        sigma * sigma,
+        bounce_sigmas[2],
+        bounce_sigmas[3],
+    )

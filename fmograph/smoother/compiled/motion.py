@@ -235,21 +235,36 @@ def motion_step(constants: np.ndarray, x: np.ndarray, dt: float, count: int) -> 
     """``count`` uniform RK4 substeps over dt: (next state, d next/d x), the bits of
     ``factors.motion.BallisticModel.propagate_with_jacobians`` for one row (its velocity columns
     of ``factors._single.propagate_with_tangent``; the drag column feeds none of them)."""
+    columns = np.empty((3, 6))
+    state = x.copy()
+    _integrate(constants, state, dt, count, columns, np.full(3, PLAIN))
+    jacobian = np.empty((6, 6))
+    _state_jacobian(columns, jacobian)
+    return state, jacobian
+
+
+@numba.njit(**JIT)
+def _integrate(
+    constants: np.ndarray, state: np.ndarray, dt: float, count: int, columns: np.ndarray, kinds: np.ndarray
+) -> None:
+    """``factors._single.propagate_with_tangent`` in place: ``count`` uniform RK4 substeps over dt
+    of state, with its compact tangent columns (the first three d v/d v0, then ``kinds``' others)
+    started in ``columns`` (len(kinds), 6)."""
     h = dt / count
     w = 1.0 / count
-    columns = np.zeros((3, 6))
+    columns[:] = 0.0
     columns[0, 3] = columns[1, 4] = columns[2, 5] = 1.0
-    kinds = np.full(3, PLAIN)
-    state = x.copy()
     for _ in range(count):
-        rk4_tangent(constants, state, h, w, columns, kinds, 3, state, columns)
-    jacobian = np.zeros((6, 6))
+        rk4_tangent(constants, state, h, w, columns, kinds, kinds.shape[0], state, columns)
+
+
+@numba.njit(**JIT)
+def _state_jacobian(columns: np.ndarray, out: np.ndarray) -> None:
+    """d state/d x0 (6, 6) from the three compact velocity columns (``factors._single.state_jacobian``)."""
     for row in range(6):
-        if row < 3:
-            jacobian[row, row] = 1.0
         for col in range(3):
-            jacobian[row, 3 + col] = columns[col, row]
-    return state, jacobian
+            out[row, col] = 1.0 if row == col else 0.0
+            out[row, 3 + col] = columns[col, row]
 
 
 def motion_map(model: BallisticModel, dt: float) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
@@ -387,22 +402,21 @@ def near_planes(
     ``filter.first_contact``'s reach test (nearer than its normal speed·dt plus gravity's fall)."""
     near = np.zeros(states.shape[0], dtype=np.bool_)
     for row in range(states.shape[0]):
-        px, py, pz, vx, vy, vz = (
-            states[row, 0],
-            states[row, 1],
-            states[row, 2],
-            states[row, 3],
-            states[row, 4],
-            states[row, 5],
-        )
         step = dt[row]
         fall = 0.5 * gravity_magnitude * step * step + 1e-3
         for plane in range(planes.shape[0]):
-            nx, ny, nz, offset = planes[plane, 0], planes[plane, 1], planes[plane, 2], planes[plane, 3]
-            if nx * px + ny * py + nz * pz - offset < abs(nx * vx + ny * vy + nz * vz) * step + fall:
+            if within_reach(planes, plane, states[row], step, fall):
                 near[row] = True
                 break
     return near
+
+
+@numba.njit(**JIT)
+def within_reach(planes: np.ndarray, plane: int, x: np.ndarray, dt: float, fall: float) -> bool:
+    """Whether state x is nearer the plane ((planes, 4): normal, offset) than its normal speed
+    covers in dt plus ``fall`` (gravity's share and a margin): else it cannot meet it within dt."""
+    nx, ny, nz, offset = planes[plane, 0], planes[plane, 1], planes[plane, 2], planes[plane, 3]
+    return nx * x[0] + ny * x[1] + nz * x[2] - offset < abs(nx * x[3] + ny * x[4] + nz * x[5]) * dt + fall
 
 
 @numba.njit(**JIT)
@@ -413,28 +427,15 @@ def motion_rows(
     ``counts`` uniform substeps: (next states, d next/d x (N, 6, 6), d next/d drag (N, 6)), the
     bits of ``factors._single.propagate_with_tangent`` (and so of the batched numpy path) row by row."""
     rows = states.shape[0]
-    out = np.empty((rows, 6))
-    jacobians = np.zeros((rows, 6, 6))
+    out = states.copy()
+    jacobians = np.empty((rows, 6, 6))
     d_drag = np.empty((rows, 6))
     columns = np.empty((4, 6))
     kinds = np.array([PLAIN, PLAIN, PLAIN, DRAG])
-    state = np.empty(6)
     for row in range(rows):
-        count = counts[row]
-        h = dt[row] / count
-        w = 1.0 / count
-        columns[:] = 0.0
-        columns[0, 3] = columns[1, 4] = columns[2, 5] = 1.0
-        state[:] = states[row]
-        for _ in range(count):
-            rk4_tangent(constants, state, h, w, columns, kinds, 4, state, columns)
-        out[row] = state
-        for axis in range(6):
-            if axis < 3:
-                jacobians[row, axis, axis] = 1.0
-            for col in range(3):
-                jacobians[row, axis, 3 + col] = columns[col, axis]
-            d_drag[row, axis] = columns[3, axis]
+        _integrate(constants, out[row], dt[row], counts[row], columns, kinds)
+        _state_jacobian(columns, jacobians[row])
+        d_drag[row] = columns[3]
     return out, jacobians, d_drag
 
 
