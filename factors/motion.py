@@ -195,13 +195,17 @@ def _process_noise(accel_psd: float, dt: float) -> np.ndarray:
     return noise
 
 
+def process_noise_blocks(accel_psd: float, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The three numbers of Q(dt) = [[position, coupling], [coupling, velocity]] ⊗ I₃ for an array
+    of dt: q·|dt|³/3, q·dt·|dt|/2 and q·|dt| (for a whitening that needs no 6×6 matrices)."""
+    magnitude = np.abs(times)
+    return accel_psd * (magnitude**3 / 3.0), accel_psd * (times * magnitude / 2.0), accel_psd * magnitude
+
+
 def _process_noise_array(accel_psd: float, times: np.ndarray) -> np.ndarray:
     """Q for an array of dt (any shape): (…, 6, 6), q·[[|dt|³/3, dt·|dt|/2], [dt·|dt|/2, |dt|]] ⊗ I₃."""
-    magnitude = np.abs(times)
     out = np.zeros((*times.shape, STATE_DIM, STATE_DIM))
-    position = accel_psd * (magnitude**3 / 3.0)
-    coupling = accel_psd * (times * magnitude / 2.0)
-    velocity = accel_psd * magnitude
+    position, coupling, velocity = process_noise_blocks(accel_psd, times)
     for axis in range(3):
         out[..., axis, axis] = position
         out[..., axis, axis + 3] = coupling

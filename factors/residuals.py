@@ -6,6 +6,8 @@ and return residual and Jacobians; the smoother whitens them with the factor's n
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from factors._batch import as_batch, per_row
@@ -13,6 +15,12 @@ from factors.bounce import ContactPlane, contact_gap, propagate_bounce_with_jaco
 from factors.magnus import magnus_increment
 from factors.motion import STATE_DIM, BallisticModel
 from factors.rolling import NORMAL_ROWS, plane_basis, rolling_model
+
+MotionResidual = Callable[
+    [BallisticModel, np.ndarray, np.ndarray, np.ndarray],
+    tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+]
+"""(model, x_i (N, 6), x_j (N, 6), dt (N,)) → :func:`motion_residual`'s (r, J_i, J_j, J_drag)."""
 
 
 def motion_residual(
@@ -71,16 +79,23 @@ def contact_gap_residual(
 
 
 def rolling_residual(
-    model: BallisticModel, x_i: np.ndarray, x_j: np.ndarray, dt: float | np.ndarray, plane: ContactPlane
+    model: BallisticModel,
+    x_i: np.ndarray,
+    x_j: np.ndarray,
+    dt: float | np.ndarray,
+    plane: ContactPlane,
+    motion: MotionResidual | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Rolling along ``plane`` (:mod:`factors.rolling`): the residual (N, 6) in the plane's frame
     ``[t₁, t₂, n]`` with (J_i, J_j (N, 6, 6), J_drag (N, 6)).
 
     Noise: :func:`factors.rolling.rolling_covariance`.  One (6,) state each gives unbatched outputs.
+    ``motion`` replaces :func:`motion_residual` for the (N, 6) pairs (a compiled one, say).
     """
     start, single = _pair(x_i, x_j)
     end = np.asarray(x_j, dtype=np.float64).reshape(start.shape)
-    residual, d_start, d_end, d_drag = motion_residual(rolling_model(model, plane), start, end, dt)
+    motion_of = motion or motion_residual
+    residual, d_start, d_end, d_drag = motion_of(rolling_model(model, plane), start, end, dt)
     basis = plane_basis(plane)
     rotation = np.zeros((6, 6))
     rotation[:3, :3] = basis

@@ -359,30 +359,6 @@ def test_a_stream_compiles_nothing_after_the_smoother_is_made(rally_shot) -> Non
     assert {name: len(kernel.overloads) for name, kernel in kernels.items()} == ready
 
 
-def test_the_compiled_bounce_residual_is_the_factors_one_row_path_bit_for_bit() -> None:
-    """``compiled.bounce.bounce_residual`` (the batch's few-row bounce intervals) against
-    ``factors.residuals.bounce_residual``, drag column included."""
-    from factors.residuals import bounce_residual
-    from fmograph.smoother.compiled import bounce as compiled_bounce
-
-    model = BallisticModel(gravity=np.array([0.0, 0.0, -9.81]), drag=0.0194, max_step=1 / 120)
-    floor = ContactPlane(normal=np.array([0.0, 0.1, 1.0]), offset=0.0285)
-    rng = np.random.default_rng(8)
-    x_i = np.c_[
-        rng.normal(0.0, 1.0, (5, 2)),
-        rng.uniform(0.05, 0.3, 5),
-        rng.normal(0.0, 5.0, (5, 2)),
-        -rng.uniform(3, 20, 5),
-    ]
-    dt = np.array([1 / 60, 1 / 30, 0.02, 1 / 60, 0.05])
-    x_j = model.propagate(x_i, dt) + 0.01
-    expected = bounce_residual(model, x_i, x_j, dt, floor, 0.8, 0.15)
-    ours = compiled_bounce.bounce_residual(model, x_i, x_j, dt, floor, 0.8, 0.15)
-    for mine, theirs in zip(ours, expected, strict=True):
-        np.testing.assert_array_equal(mine, theirs)
-    assert np.abs(expected[3]).max() > 0.1  # the rows bounce: restitution matters
-
-
 @pytest.mark.parametrize("rows", [3, 60])
 def test_the_compiled_motion_residual_is_the_factors_one_bit_for_bit(rows: int) -> None:
     """``compiled.motion.motion_residual`` (the batch's motion intervals) against

@@ -20,10 +20,9 @@ from dataclasses import dataclass, field, replace
 import gtsam
 import numpy as np
 
-from factors.bounce import contact_time
 from factors.magnus import magnus_increment
-from factors.measurement import PinholeRig, pixel_depth_residual
-from factors.motion import FEW_ROWS, BallisticModel
+from factors.measurement import PinholeRig
+from factors.motion import BallisticModel, process_noise_blocks
 from factors.residuals import (
     bounce_residual,
     contact_gap_residual,
@@ -34,7 +33,10 @@ from factors.residuals import (
 from factors.rolling import NORMAL_ROWS
 from fmograph.smoother import banded
 from fmograph.smoother.compiled import bounce as compiled_bounce
+from fmograph.smoother.compiled import linearise as compiled_linearise
 from fmograph.smoother.compiled import motion as compiled_motion
+from fmograph.smoother.compiled import schedule as compiled_schedule
+from fmograph.smoother.compiled.measurement import rig_array
 from fmograph.smoother.filter import NO_PLANE, Surfaces, bounce_noise
 from fmograph.smoother.options import SmootherOptions
 
@@ -150,10 +152,9 @@ def _interval_whitening(
     ``W = [[w_pp·I, 0], [w_vp·I, w_vv·I]]``.  Three numbers per interval instead of a batched 6×6
     Cholesky and inverse (the same lower-triangular W, to round-off).
     """
-    Q = np.asarray(problem.model.Q(dt)).reshape(-1, 6, 6)
-    position = Q[:, 0, 0].copy()
-    coupling = Q[:, 0, 3].copy()
-    velocity = Q[:, 3, 3].copy()
+    position, coupling, velocity = process_noise_blocks(
+        float(problem.model.accel_psd), np.asarray(dt, dtype=np.float64)
+    )
     bounce = np.flatnonzero(kinds == BOUNCE)
     if bounce.size:
         speed = np.linalg.norm(states[bounce, 3:], axis=1)
@@ -190,16 +191,6 @@ def hit_sigma(
     return np.sqrt(options.hit_position_sigma**2 + (np.asarray(dt) * jump) ** 2 / 12.0)
 
 
-def _whiten(w: tuple[np.ndarray, np.ndarray, np.ndarray], J: np.ndarray) -> np.ndarray:
-    """W @ J for every interval; J is (N, 6) or (N, 6, c)."""
-    shape = (-1, 1, 1) if J.ndim == 3 else (-1, 1)
-    w_pp, w_vp, w_vv = (factor.reshape(shape) for factor in w)
-    out = np.empty(J.shape)
-    out[:, :3] = w_pp * J[:, :3]
-    out[:, 3:] = w_vp * J[:, :3] + w_vv * J[:, 3:]
-    return out
-
-
 def linearise(
     problem: SegmentProblem,
     states: np.ndarray,
@@ -219,12 +210,9 @@ def linearise(
 
     # Measurements: pixel + depth, whitened by their σ; unused depth rows are zeroed.
     m_idx = problem.meas_state
-    r, J = pixel_depth_residual(problem.rig, states[m_idx], problem.meas_uvd)
-    r = r / problem.meas_sigma
-    J = J / problem.meas_sigma[:, :, None]
-    no_depth = ~problem.meas_has_depth
-    r[no_depth, 2] = 0.0
-    J[no_depth, 2, :] = 0.0
+    r, J = compiled_linearise.measurement_rows(
+        rig_array(problem.rig), states, m_idx, problem.meas_uvd, problem.meas_sigma, problem.meas_has_depth
+    )
     unary_rows = np.where(problem.meas_has_depth, 3, 2)
     box_weight = None
     if problem.robust_scale is not None:
@@ -257,11 +245,14 @@ def linearise(
     # Residuals and Jacobians of every family first, unwhitened, then one whitening of all rows
     # (hit rows keep W = I: their σ is applied here and their velocity rows stay zero).
     motion = np.flatnonzero(kinds == MOTION)
-    if motion.size:
+    constants = np.array(model._constants)
+    if motion.size and bool(np.all(np.isfinite(dt[motion]) & (dt[motion] > 0))):
         # Row by row through the compiled motion map (the same bits as factors' batched path).
-        finite = bool(np.all(np.isfinite(dt[motion]) & (dt[motion] > 0)))
-        residual_of = compiled_motion.motion_residual if finite else motion_residual
-        res, J_i, J_j, J_k = residual_of(model, states[motion], states[motion + 1], dt[motion])
+        compiled_linearise.motion_into(
+            constants, model.max_step, states, dt, motion, pair_A_i, pair_A_j, pair_A_drag, pair_b
+        )
+    elif motion.size:
+        res, J_i, J_j, J_k = motion_residual(model, states[motion], states[motion + 1], dt[motion])
         pair_A_i[motion] = J_i
         pair_A_j[motion] = J_j
         pair_A_drag[motion] = J_k
@@ -278,19 +269,39 @@ def linearise(
         pair_A_i[lifted] -= d_start
         pair_A_j[lifted] -= d_end
         pair_A_lift[lifted] = -d_lift
+    # A bounce must touch its plane: each bounce interval's contact gap (zero where its path meets
+    # the plane) becomes a one-row residual on its first state (gathered by _contact_gaps).
+    gap = np.zeros(N)
+    d_gap = np.zeros((N, 6))
     bounce_planes = planes[kinds == BOUNCE]
     for plane in np.unique(bounce_planes) if bounce_planes.size else ():
         sel = np.flatnonzero((kinds == BOUNCE) & (planes == plane))
-        # A few rows go row by row (factors' one-row path, compiled: the same bits).
-        few = sel.size <= FEW_ROWS and bool(np.all(np.isfinite(dt[sel]) & (dt[sel] > 0)))
-        res, J_i, J_j, J_e, J_mu, J_k = (compiled_bounce.bounce_residual if few else bounce_residual)(
-            model,
-            states[sel],
-            states[sel + 1],
-            dt[sel],
-            problem.surfaces.planes[plane],
-            surface[plane, 0],
-            surface[plane, 1],
+        contact_plane = problem.surfaces.planes[plane]
+        # Row by row through factors' one-row path, compiled (the bits of its batched path).
+        if bool(np.all(np.isfinite(dt[sel]) & (dt[sel] > 0))):
+            normal, offset, parts = compiled_bounce.plane_parts(contact_plane)
+            compiled_linearise.bounce_into(
+                constants,
+                model.max_step,
+                states,
+                dt,
+                sel,
+                normal,
+                offset,
+                parts,
+                float(surface[plane, 0]),
+                float(surface[plane, 1]),
+                pair_A_i,
+                pair_A_j,
+                pair_A_surface,
+                pair_A_drag,
+                pair_b,
+                gap,
+                d_gap,
+            )
+            continue
+        res, J_i, J_j, J_e, J_mu, J_k = bounce_residual(
+            model, states[sel], states[sel + 1], dt[sel], contact_plane, surface[plane, 0], surface[plane, 1]
         )
         pair_A_i[sel] = J_i
         pair_A_j[sel] = J_j
@@ -298,10 +309,21 @@ def linearise(
         pair_A_surface[sel, :, 1] = J_mu
         pair_A_drag[sel] = J_k
         pair_b[sel] = res
+        plane_gap, plane_d_gap = contact_gap_residual(model, states[sel], dt[sel], contact_plane)
+        gap[sel] = plane_gap[:, 0]
+        d_gap[sel] = plane_d_gap[:, 0]
     rolls = np.flatnonzero(kinds == ROLL)
     if rolls.size:
         floor = problem.surfaces.planes[rolling_plane(problem.surfaces, model.gravity)]
-        res, J_i, J_j, J_k = rolling_residual(model, states[rolls], states[rolls + 1], dt[rolls], floor)
+        finite = bool(np.all(np.isfinite(dt[rolls]) & (dt[rolls] > 0)))
+        res, J_i, J_j, J_k = rolling_residual(
+            model,
+            states[rolls],
+            states[rolls + 1],
+            dt[rolls],
+            floor,
+            motion=compiled_motion.motion_residual if finite else None,
+        )
         pair_A_i[rolls] = J_i
         pair_A_j[rolls] = J_j
         pair_A_drag[rolls] = J_k
@@ -324,13 +346,12 @@ def linearise(
         pair_b[hits, :3] = res / sigma[:, :, 0]
     w_pp, w_vp, w_vv = _interval_whitening(problem, states, dt, kinds)
     w_pp[hits], w_vp[hits], w_vv[hits] = 1.0, 0.0, 1.0
-    whitening = (w_pp, w_vp, w_vv)
-    pair_A_i = _whiten(whitening, pair_A_i)
-    pair_A_j = _whiten(whitening, pair_A_j)
-    pair_A_surface = _whiten(whitening, pair_A_surface)
-    pair_A_drag = _whiten(whitening, pair_A_drag)
-    pair_A_lift = _whiten(whitening, pair_A_lift)
-    pair_b = -_whiten(whitening, pair_b)
+    pair_A_i = compiled_linearise.whiten(w_pp, w_vp, w_vv, pair_A_i)
+    pair_A_j = compiled_linearise.whiten(w_pp, w_vp, w_vv, pair_A_j)
+    pair_A_surface = compiled_linearise.whiten(w_pp, w_vp, w_vv, pair_A_surface)
+    pair_A_drag = compiled_linearise.whiten(w_pp, w_vp, w_vv, pair_A_drag[:, :, None])[:, :, 0]
+    pair_A_lift = compiled_linearise.whiten(w_pp, w_vp, w_vv, pair_A_lift)
+    pair_b = -compiled_linearise.whiten(w_pp, w_vp, w_vv, pair_b[:, :, None])[:, :, 0]
     if rolls.size:
         rows = list(NORMAL_ROWS)
         pair_A_i[rolls[:, None], rows] = contact_rows[0]
@@ -348,9 +369,9 @@ def linearise(
         bound_A = np.concatenate([bound_A, start_A])
         bound_b = np.concatenate([bound_b, start_b])
     cost = measurement_cost + float(np.sum(interval_chi2)) + float(np.sum(bound_b**2))
-    # A bounce must touch its plane: its gap is a one-row residual on the interval's first state,
-    # solved with the bounds and reported in the interval's χ² (how hits and starts are judged).
-    gap_keys, gap_A, gap_b = _contact_gaps(problem, model, states, dt, kinds, planes)
+    # The contact gaps are solved with the bounds and reported in the interval's χ² (how hits and
+    # starts are judged).
+    gap_keys, gap_A, gap_b = _contact_gaps(kinds, planes, gap, d_gap)
     if gap_keys.size:
         cost += float(np.sum(gap_b**2))
         interval_chi2 = interval_chi2.copy()
@@ -472,27 +493,14 @@ def rolling_plane(surfaces: Surfaces, gravity: np.ndarray) -> int:
 
 
 def _contact_gaps(
-    problem: SegmentProblem,
-    model: BallisticModel,
-    states: np.ndarray,
-    dt: np.ndarray,
-    kinds: np.ndarray,
-    planes: np.ndarray,
+    kinds: np.ndarray, planes: np.ndarray, gap: np.ndarray, d_gap: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(state index, A (n,1,6), b (n,1)) of the whitened contact-gap rows of the bounce intervals
-    whose path misses their plane (a bounce factor reflects the velocity there all the same)."""
-    keys, rows_A, rows_b = [], [], []
-    bounce_planes = planes[kinds == BOUNCE]
-    for plane in np.unique(bounce_planes) if bounce_planes.size else ():
-        sel = np.flatnonzero((kinds == BOUNCE) & (planes == plane))
-        gap, d_gap = contact_gap_residual(model, states[sel], dt[sel], problem.surfaces.planes[plane])
-        off = np.flatnonzero(gap[:, 0] != 0.0)
-        keys.append(sel[off])
-        rows_A.append(d_gap[off] / CONTACT_SIGMA)
-        rows_b.append(-gap[off] / CONTACT_SIGMA)
-    if not keys:
-        return np.zeros(0, dtype=int), np.zeros((0, 1, 6)), np.zeros((0, 1))
-    return np.concatenate(keys), np.concatenate(rows_A), np.concatenate(rows_b)
+    whose path misses their plane (a bounce factor reflects the velocity there all the same);
+    ``gap`` (K−1,) and ``d_gap`` (K−1, 6) are each interval's (``factors.bounce.contact_gap``)."""
+    keys = np.flatnonzero((kinds == BOUNCE) & (gap != 0.0))
+    keys = keys[np.argsort(planes[keys], kind="stable")]  # plane by plane: the rows' order in the sums
+    return keys, d_gap[keys, None, :] / CONTACT_SIGMA, -gap[keys, None] / CONTACT_SIGMA
 
 
 MIN_BOUNCE_SPEED = 0.5
@@ -514,52 +522,40 @@ def _volume_bounds(
     through a wall or collapse onto the camera centre (where every pixel residual vanishes).
     The ball is physically inside the court: each violated plane (or the minimum range) adds
     a one-row residual ``distance/σ`` — zero, and absent, wherever the state is feasible.
+    A surface with edges (a table) only bounds the states above or below it.
+
+    A detected box never shows the ball much smaller than it is (blur only enlarges it): the
+    ball cannot be nearer than its box allows, which rules out the range collapsing onto the
+    camera.  And no hand-hit ball is faster than max_speed: a hinge on |v| (a free velocity
+    across a hit interval could otherwise take any value the pixels allow).
     """
-    normals = [plane.normal for plane in problem.surfaces.planes]
-    offsets = [plane.offset for plane in problem.surfaces.planes]
     # The camera's optical axis as a plane: z_cam ≥ MIN_RANGE, for a state with a detection (a
     # ball out of view may pass beside or behind a camera standing inside the court).
     axis = problem.rig.rotation[:, 2]
-    normals.append(axis)
-    offsets.append(float(axis @ problem.rig.translation) + MIN_RANGE)
-    normals_arr = np.array(normals)
-    distance = states[:, :3] @ normals_arr.T - np.array(offsets)  # (K, planes)
-    unseen = np.ones(states.shape[0], dtype=bool)
-    unseen[problem.meas_state] = False
-    distance[unseen, -1] = 0.0
-    # A surface with edges (a table) only bounds the states above or below it.
-    for index, plane in enumerate(problem.surfaces.planes):
-        if plane.extent is not None:
-            distance[~plane.over(states[:, :3]), index] = 0.0
-    state_index, plane_index = np.nonzero(distance < 0.0)
-    A = np.zeros((state_index.size, 1, 6))
-    A[:, 0, :3] = normals_arr[plane_index] / VOLUME_SIGMA
-    b = -(distance[state_index, plane_index] / VOLUME_SIGMA)[:, None]
-    # A detected box never shows the ball much smaller than it is (blur only enlarges it): the
-    # ball cannot be nearer than its box allows.  Rules out the range collapsing onto the camera.
-    if problem.min_range is not None:
-        z = states[:, :3] @ axis - float(axis @ problem.rig.translation)
-        near = np.flatnonzero(np.isfinite(problem.min_range) & (z < problem.min_range))
-        if near.size:
-            weight = np.ones(near.size) if box_weight is None else box_weight[near]
-            A_near = np.zeros((near.size, 1, 6))
-            A_near[:, 0, :3] = axis * (weight / VOLUME_SIGMA)[:, None]
-            b_near = -((z[near] - problem.min_range[near]) * weight / VOLUME_SIGMA)[:, None]
-            state_index = np.concatenate([state_index, near])
-            A = np.concatenate([A, A_near])
-            b = np.concatenate([b, b_near])
-    # No hand-hit ball is faster than max_speed: a hinge on |v| (a free velocity across a hit
-    # interval could otherwise take any value the pixels allow).
-    speed = np.linalg.norm(states[:, 3:], axis=1)
-    fast = np.flatnonzero(speed > problem.options.max_speed)
-    if fast.size:
-        A_fast = np.zeros((fast.size, 1, 6))
-        A_fast[:, 0, 3:] = states[fast, 3:] / speed[fast, None] / SPEED_SIGMA
-        b_fast = -((speed[fast] - problem.options.max_speed) / SPEED_SIGMA)[:, None]
-        state_index = np.concatenate([state_index, fast])
-        A = np.concatenate([A, A_fast])
-        b = np.concatenate([b, b_fast])
-    return state_index, A, b
+    near_offset = float(axis @ problem.rig.translation)
+    normals = np.vstack([problem.surfaces.normals, axis])
+    plane_rows, extents, has_extent = problem.surfaces.contact_arrays
+    offsets = np.append(plane_rows[:, 3], near_offset + MIN_RANGE)
+    distance = states[:, :3] @ normals.T - offsets  # (K, planes + 1)
+    seen = np.zeros(states.shape[0], dtype=bool)
+    seen[problem.meas_state] = True
+    K = states.shape[0]
+    no_bound = problem.min_range is None
+    return compiled_linearise.volume_rows(
+        states,
+        distance,
+        normals,
+        offsets,
+        extents,
+        has_extent,
+        seen,
+        states[:, :3] @ axis - near_offset,
+        np.full(K, np.nan) if no_bound else problem.min_range,
+        np.ones(K) if box_weight is None else box_weight,
+        problem.options.max_speed,
+        VOLUME_SIGMA,
+        SPEED_SIGMA,
+    )
 
 
 def _surface_prior(problem: SegmentProblem) -> tuple[np.ndarray, np.ndarray]:
@@ -850,18 +846,7 @@ def _drop_quick_returns(planes: np.ndarray, kinds: np.ndarray, model: BallisticM
     that has moved, or the solver absorbing misfit with a free velocity kick.
     """
     return_time = 2.0 * MIN_BOUNCE_SPEED / max(float(np.linalg.norm(model.gravity)), 1e-9)
-    last_plane, last_time = NO_PLANE, -np.inf
-    for interval in range(planes.size):
-        if kinds[interval] == HIT:
-            last_plane = NO_PLANE
-            continue
-        plane_index = int(planes[interval])
-        if plane_index == NO_PLANE:
-            continue
-        if plane_index == last_plane and t[interval] - last_time < return_time:
-            planes[interval] = NO_PLANE
-            continue
-        last_plane, last_time = plane_index, float(t[interval])
+    compiled_schedule.drop_quick_returns(planes, kinds, np.asarray(t, dtype=np.float64), return_time, HIT)
 
 
 def schedule_bounces(
@@ -886,23 +871,18 @@ def schedule_bounces(
     planes = np.full(dt.shape, NO_PLANE)
     if not surfaces.planes or dt.size == 0:
         return new_kinds, planes
-    x = states[:-1]
-    best_tau = np.full(dt.shape, np.inf)
-    g = float(np.linalg.norm(model.gravity))
-    for index, plane in enumerate(surfaces.planes):
-        distance = x[:, :3] @ plane.normal - plane.offset
-        approach = x[:, 3:] @ plane.normal
-        reach = np.abs(approach) * dt + 0.5 * g * dt**2 + 1e-3
-        near = np.flatnonzero((distance < reach) & (new_kinds == MOTION))
-        if near.size == 0:
-            continue
-        tau = contact_time(model, x[near], dt[near], plane)
-        # A grazing contact is rolling or sliding, which the volume bound handles; as a bounce it
-        # would let a track hug a wall with a free velocity kick every frame.
-        fast_enough = -approach[near] >= MIN_BOUNCE_SPEED
-        ok = np.isfinite(tau) & (tau >= 0) & (tau <= dt[near]) & (tau < best_tau[near]) & fast_enough
-        best_tau[near[ok]] = tau[ok]
-        planes[near[ok]] = index
+    # A grazing contact is rolling or sliding, which the volume bound handles; as a bounce it
+    # would let a track hug a wall with a free velocity kick every frame.
+    planes = compiled_schedule.earliest_contacts(
+        np.array(model._constants),
+        model.max_step,
+        states,
+        dt,
+        new_kinds == MOTION,
+        *surfaces.contact_arrays,
+        float(np.linalg.norm(model.gravity)),
+        MIN_BOUNCE_SPEED,
+    )
     if previous_planes is not None:
         for interval in np.flatnonzero(previous_planes != NO_PLANE):
             plane_index = int(previous_planes[interval])

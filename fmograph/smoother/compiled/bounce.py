@@ -217,43 +217,6 @@ def bounce_map_of(
     return propagate
 
 
-def bounce_residual(
-    model: BallisticModel,
-    x_i: np.ndarray,
-    x_j: np.ndarray,
-    dt: np.ndarray,
-    plane: ContactPlane,
-    restitution: float,
-    friction: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``factors.residuals.bounce_residual`` for (N, 6) pairs with finite dt > 0, row by row through
-    ``bounce_map``: the same bits as its one-row path (which factors takes for a few rows), at a
-    fraction of its cost.  (r, J_i, J_j, J_restitution, J_friction, J_drag)."""
-    rows = x_i.shape[0]
-    residual = np.empty((rows, 6))
-    d_start = np.empty((rows, 6, 6))
-    d_end = np.broadcast_to(np.eye(6), (rows, 6, 6)).copy()
-    d_e, d_mu, d_k = np.empty((rows, 6)), np.empty((rows, 6)), np.empty((rows, 6))
-    constants = np.array(model._constants)
-    normal, offset, parts = plane_parts(plane)
-    for row, step in enumerate(np.asarray(dt, dtype=float).tolist()):
-        count = single_substep_count(step, model.max_step)
-        predicted, jacobian, e_column, mu_column, drag_column = bounce_map(
-            constants,
-            np.array(x_i[row], dtype=float, order="C"),
-            step / count,
-            count,
-            normal,
-            offset,
-            parts,
-            float(restitution),
-            float(friction),
-        )
-        residual[row] = x_j[row] - predicted
-        d_start[row], d_e[row], d_mu[row], d_k[row] = -jacobian, -e_column, -mu_column, -drag_column
-    return residual, d_start, d_end, d_e, d_mu, d_k
-
-
 @numba.njit(**JIT)
 def contact_time(
     constants: np.ndarray,

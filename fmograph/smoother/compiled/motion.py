@@ -4,13 +4,13 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from math import sqrt
+from math import ceil, sqrt
 
 import numba
 import numpy as np
 
 from factors import _single
-from factors._batch import single_substep_count
+from factors._batch import _SUBSTEP_SLACK, single_substep_count
 from factors.bounce import ContactPlane
 from factors.motion import BallisticModel
 from factors.rolling import plane_basis, rolling_model
@@ -420,12 +420,18 @@ def within_reach(planes: np.ndarray, plane: int, x: np.ndarray, dt: float, fall:
 
 
 @numba.njit(**JIT)
+def substep_count(dt: float, max_step: float) -> int:
+    """``factors._batch.single_substep_count``: uniform RK4 substeps of at most max_step over dt."""
+    return max(ceil(abs(dt) / max_step - _SUBSTEP_SLACK), 1)
+
+
+@numba.njit(**JIT)
 def motion_rows(
-    constants: np.ndarray, states: np.ndarray, dt: np.ndarray, counts: np.ndarray
+    constants: np.ndarray, max_step: float, states: np.ndarray, dt: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``BallisticModel.propagate_with_jacobians`` for (N, 6) states, each over its dt in its
-    ``counts`` uniform substeps: (next states, d next/d x (N, 6, 6), d next/d drag (N, 6)), the
-    bits of ``factors._single.propagate_with_tangent`` (and so of the batched numpy path) row by row."""
+    """``BallisticModel.propagate_with_jacobians`` for (N, 6) states, each over its dt:
+    (next states, d next/d x (N, 6, 6), d next/d drag (N, 6)), the bits of
+    ``factors._single.propagate_with_tangent`` (and so of the batched numpy path) row by row."""
     rows = states.shape[0]
     out = states.copy()
     jacobians = np.empty((rows, 6, 6))
@@ -433,7 +439,7 @@ def motion_rows(
     columns = np.empty((4, 6))
     kinds = np.array([PLAIN, PLAIN, PLAIN, DRAG])
     for row in range(rows):
-        _integrate(constants, out[row], dt[row], counts[row], columns, kinds)
+        _integrate(constants, out[row], dt[row], substep_count(dt[row], max_step), columns, kinds)
         _state_jacobian(columns, jacobians[row])
         d_drag[row] = columns[3]
     return out, jacobians, d_drag
@@ -444,10 +450,11 @@ def motion_residual(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``factors.residuals.motion_residual`` for (N, 6) pairs with finite dt > 0, compiled: the
     same bits.  (r, J_i, J_j, J_drag)."""
-    times = np.ascontiguousarray(dt, dtype=float)
-    counts = np.array([single_substep_count(step, model.max_step) for step in times.tolist()], dtype=np.int64)
     predicted, d_state, d_drag = motion_rows(
-        np.array(model._constants), np.ascontiguousarray(x_i, dtype=float), times, counts
+        np.array(model._constants),
+        model.max_step,
+        np.ascontiguousarray(x_i, dtype=float),
+        np.ascontiguousarray(dt, dtype=float),
     )
     rows = predicted.shape[0]
     identities = np.broadcast_to(np.eye(6), (rows, 6, 6)).copy()
