@@ -14,6 +14,7 @@ import numpy as np
 
 from fmograph.smoother.compiled import JIT
 from fmograph.smoother.compiled.bounce import _locate_contact, bounce_map
+from fmograph.smoother.compiled.measurement import camera_residual_into
 from fmograph.smoother.compiled.motion import DRAG, PLAIN, _integrate, _state_jacobian, dot3, substep_count
 
 
@@ -146,37 +147,15 @@ def measurement_rows(
     """``factors.measurement.pixel_depth_residual`` of each measurement's state, divided by its σ,
     the depth row zeroed where it has none: (r (M, 3), J (M, 3, 6)).  ``camera``: ``rig_array``."""
     rows = meas_state.shape[0]
-    residual = np.empty((rows, 3))
+    residual = np.zeros((rows, 3))
     jacobian = np.zeros((rows, 3, 6))
-    fx, fy, cx, cy, radius = camera[0], camera[1], camera[2], camera[3], camera[4]
     for m in range(rows):
-        x = states[meas_state[m]]
-        o0, o1, o2 = x[0] - camera[14], x[1] - camera[15], x[2] - camera[16]
-        x_cam = (o0 * camera[5] + o1 * camera[8]) + o2 * camera[11]
-        y_cam = (o0 * camera[6] + o1 * camera[9]) + o2 * camera[12]
-        z_cam = (o0 * camera[7] + o1 * camera[10]) + o2 * camera[13]
-        inverse_z = 1.0 / z_cam
-        distance = np.sqrt((x_cam * x_cam + y_cam * y_cam) + z_cam * z_cam)
-        surface_fraction = 1.0 - radius / distance
-        inverse_z2 = inverse_z * inverse_z
-        depth_scale = radius * z_cam / (distance * distance * distance)
-        prediction = (fx * x_cam * inverse_z + cx, fy * y_cam * inverse_z + cy, z_cam * surface_fraction)
-        d_camera = (
-            (fx * inverse_z, 0.0, -fx * x_cam * inverse_z2),
-            (0.0, fy * inverse_z, -fy * y_cam * inverse_z2),
-            (depth_scale * x_cam, depth_scale * y_cam, depth_scale * z_cam + surface_fraction),
-        )
         width = 3 if has_depth[m] else 2
-        for row in range(3):
-            if row >= width:
-                residual[m, row] = 0.0
-                continue
-            residual[m, row] = (prediction[row] - measured[m, row]) / sigma[m, row]
-            d0, d1, d2 = d_camera[row]
+        camera_residual_into(camera, states[meas_state[m]], measured[m], width, residual[m], jacobian[m])
+        for row in range(width):
+            residual[m, row] /= sigma[m, row]
             for col in range(3):
-                axis = 5 + 3 * col
-                value = (d0 * camera[axis] + d1 * camera[axis + 1]) + d2 * camera[axis + 2]
-                jacobian[m, row, col] = value / sigma[m, row]
+                jacobian[m, row, col] /= sigma[m, row]
     return residual, jacobian
 
 

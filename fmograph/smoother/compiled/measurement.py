@@ -119,6 +119,24 @@ def camera_residual(camera: np.ndarray, x: np.ndarray, measured: np.ndarray) -> 
 
     ``camera`` (17,): fx, fy, cx, cy, radius, world_from_camera R row-major (9), t (3) — ``rig_array``.
     """
+    width = measured.shape[0]
+    residual = np.empty(width)
+    jacobian = np.zeros((width, 6))
+    camera_residual_into(camera, x, measured, width, residual, jacobian)
+    return residual, jacobian
+
+
+@numba.njit(**JIT)
+def camera_residual_into(
+    camera: np.ndarray,
+    x: np.ndarray,
+    measured: np.ndarray,
+    width: int,
+    residual: np.ndarray,
+    jacobian: np.ndarray,
+) -> None:
+    """``camera_residual``'s first ``width`` rows written into ``residual`` and ``jacobian``'s
+    position columns (its velocity columns are left as they are: zero for a camera)."""
     fx, fy, cx, cy, radius = camera[0], camera[1], camera[2], camera[3], camera[4]
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = (
         camera[5],
@@ -147,16 +165,12 @@ def camera_residual(camera: np.ndarray, x: np.ndarray, measured: np.ndarray) -> 
         (depth_scale * x_cam, depth_scale * y_cam, depth_scale * z_cam + surface_fraction),
     )
     rotation = ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22))
-    width = measured.shape[0]
-    residual = np.empty(width)
-    jacobian = np.zeros((width, 6))
     for row in range(width):
         residual[row] = prediction[row] - measured[row]
         d0, d1, d2 = d_camera[row]
         for col in range(3):
             axis = rotation[col]
             jacobian[row, col] = (d0 * axis[0] + d1 * axis[1]) + d2 * axis[2]
-    return residual, jacobian
 
 
 def rig_array(rig: PinholeRig) -> np.ndarray:
