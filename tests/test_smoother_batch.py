@@ -649,3 +649,20 @@ def test_a_launch_through_a_wall_bounce_finds_the_velocity_that_reaches_the_dept
     assert np.linalg.norm(straight - truth) > 0.3 * np.linalg.norm(truth)
     # Too few depth points beyond the anchor: no launch.
     assert batch._launched_through(ctx, t, state, anchor, end, point_state[:3], points[:3]) is None
+
+
+def test_detections_the_filter_coasted_past_after_a_hit_before_a_wall_are_taken() -> None:
+    """Rally 7 filmed at 30 frames/s: a hit (frame 98.8) three frames before a front-wall bounce
+    (102.1).  The filter coasts from frame 97 to 107 past the detections of both flights; without
+    them in the graph the track bridged the coast with one hit at 107, 1-3 m from the ball, and
+    the re-association against it could not take them back.  Tried as the ball after a hit where
+    the coast began (the flight after it carried back through the wall), the run is taken."""
+    shot, detections, labels = simulated_case("rally", 7, fps=30.0)
+    track = smooth_batch(detections, shot.scene)
+    run = np.flatnonzero(np.asarray(labels.is_true) & (detections.frame >= 100) & (detections.frame <= 106))
+    assert run.size >= 5
+    assert np.all(track.verdicts.accepted[run])
+    rows = np.flatnonzero(np.isin(track.frame, detections.frame[run]))
+    errors = np.linalg.norm(track.position[rows] - shot.flight.position[track.frame[rows]], axis=1)
+    assert np.max(errors) < 0.3
+    assert any(b.plane == "front" and 3.35 < b.t < 3.45 for b in track.bounces)

@@ -33,6 +33,7 @@ from fmograph.smoother.graph import (
     BOUNCE,
     FIXED_KINDS,
     HIT,
+    MOTION,
     SegmentProblem,
     SegmentSolution,
     flight_pieces,
@@ -530,6 +531,9 @@ def _smooth_segment(ctx: _Context, segment: FilteredSegment, *, search_hits: boo
         plan = _search_hits(robust_problem, robust)
         if np.any(plan.kinds == HIT):
             robust = _with_hits(robust_problem, robust, plan)
+        robust, robust_problem, association, all_depth = _take_coasted_runs(
+            ctx, segment, robust_problem, robust, association, all_depth
+        )
     robust = _pruned(ctx, robust_problem, robust)
     if np.any(robust.kinds == HIT):
         robust = _with_hits(robust_problem, robust, _shift_hits(robust_problem, robust))
@@ -1744,6 +1748,123 @@ def _place_junction_hits(
         )
         plan.splice(a, best if best.chi2 < base.chi2 - penalty else base)
     return plan
+
+
+COAST_RUN_MIN = 3
+"""Frames in a row with a candidate, inside a stretch the filter coasted through, that are tried
+as the ball (``_take_coasted_runs``)."""
+COAST_SETTLED = 2 * SETTLE_FRAMES
+"""Associated states a track has before a coast for its run to be tried: a hit needs the flight
+before it settled (a young track's coast is its start still converging)."""
+
+
+def _coasted_runs(
+    ctx: _Context, segment: FilteredSegment, association: np.ndarray
+) -> list[tuple[int, int, int, int, np.ndarray]]:
+    """(first state of the coast, the first state after it, first and last state of the run, the
+    run's candidates (−1 where a frame has none)) of each run of ≥ COAST_RUN_MIN frames with a
+    candidate, none more than one frame apart, inside a coast of the track (a stretch without an
+    associated candidate between two with one); each frame's most confident candidate stands for it."""
+    meas = ctx.meas
+    first = int(segment.frame[0])
+    states = len(segment.t)
+    index = np.flatnonzero((meas.frame >= first) & (meas.frame <= int(segment.frame[-1])))
+    best = np.full(states, -1)
+    for row in index[np.argsort(-meas.conf[index], kind="stable")]:
+        if best[meas.frame[row] - first] < 0:
+            best[meas.frame[row] - first] = row
+    runs = []
+    coasting = association < 0
+    starts = np.flatnonzero(coasting & ~np.r_[True, coasting[:-1]])
+    for start in starts:
+        stop = start + int(np.argmin(np.r_[coasting[start:], False]))
+        if stop >= states or np.sum(~coasting[:start]) < COAST_SETTLED:
+            continue  # the track's end, or its head (not yet settled: no flight to change)
+        state = start
+        while state < stop:
+            if best[state] < 0:
+                state += 1
+                continue
+            run_start = run_end = state
+            # A frame without a candidate does not end the run (a detector misses the odd frame).
+            while state < stop and (best[state] >= 0 or (state + 1 < stop and best[state + 1] >= 0)):
+                run_end = state if best[state] >= 0 else run_end
+                state += 1
+            if np.sum(best[run_start : run_end + 1] >= 0) >= COAST_RUN_MIN:
+                runs.append((int(start), int(stop), run_start, run_end, best[run_start : run_end + 1].copy()))
+    return runs
+
+
+def _take_coasted_runs(
+    ctx: _Context,
+    segment: FilteredSegment,
+    problem: SegmentProblem,
+    solution: SegmentSolution,
+    association: np.ndarray,
+    depth_used: np.ndarray,
+) -> tuple[SegmentSolution, SegmentProblem, np.ndarray, np.ndarray]:
+    """Try each coasted run of candidates as the ball, after a hit where the coast began.
+
+    The filter coasts where it lost the ball to a velocity change it could not predict (a
+    racquet hit a frame or two before a wall bounce, at 30 frames/s), and the detections it
+    coasted past are never in the graph: no residual points at the hit, and the smoothed track
+    through the coast is too far from them for the re-association to take them.  Each run is
+    tried on a local window with a hit in each interval from the coast's start to the run's, and
+    with none, from the flight after the coast carried back through the bounce model; it is taken
+    when the window's truncated χ² with the run's candidates (each left out costs its gate, so
+    both readings are scored on the same candidates) and the hit's BIC penalty falls, and the
+    whole track re-solved from it keeps the gain (``_with_hits``).
+    """
+    for coast, coast_end, run_start, run_end, candidates in _coasted_runs(ctx, segment, association):
+        trial_association, trial_depth = association.copy(), depth_used.copy()
+        trial_association[run_start : run_end + 1] = candidates
+        trial_depth[run_start : run_end + 1] = (candidates >= 0) & np.isfinite(ctx.meas.depth[candidates])
+        trial_problem = _problem(ctx, segment, trial_association, trial_depth, problem.robust_scale)
+        first = max(coast - 1, 0)
+        a, b, local = _trial_window(trial_problem, first, run_end)
+        _, _, base_local = _trial_window(problem, first, run_end)
+        if local is None or base_local is None:
+            continue
+        jobs = [
+            _job(
+                base_local,
+                solution.states[a : b + 1],
+                solution.kinds[a:b],
+                initial_planes=solution.planes[a:b],
+            )
+        ]
+        settled = min(coast_end + SETTLE_FRAMES, b)
+        # The flight after the coast carried back through the bounce model to each interval the
+        # hit may lie in (the run may hold a contact, a wall just after the hit, that no line
+        # through it has), and to the coast's start with no hit: contacts the filter missed.
+        for interval in [None, *range(first, run_start)]:
+            # The hit tried replaces any the track put inside the coast (two kicks a few frames
+            # apart are a free position jump, HIT_SEPARATION).
+            kinds = solution.kinds[a:b].copy()
+            inside = kinds[first - a : coast_end - a]
+            inside[inside == HIT] = MOTION
+            if interval is not None:
+                kinds[interval - a] = HIT
+            carried = solution.states[a : b + 1].copy()
+            span = slice((first if interval is None else interval) + 1, settled + 1)
+            carried[span.start - a : span.stop - a] = _propagated(
+                ctx, solution.states[span], segment.t[span], -1
+            )
+            jobs.append(_job(local, carried, kinds))
+        if len(jobs) == 1:
+            continue
+        base, *trials = _solve_all(jobs)
+        best = min(trials, key=lambda trial: _scored(local, trial)[0])
+        if _scored(local, best)[0] >= _scored(local, base)[0]:
+            continue
+        plan = _HitPlan.start(solution)
+        replaced = plan.kinds[first:coast_end]
+        replaced[replaced == HIT] = MOTION
+        plan.splice(a, best)
+        taken = _with_hits(trial_problem, solution, plan)
+        if taken is not solution:
+            solution, problem, association, depth_used = taken, trial_problem, trial_association, trial_depth
+    return solution, problem, association, depth_used
 
 
 def _hit_candidates(problem: SegmentProblem, solution: SegmentSolution) -> list[int]:
