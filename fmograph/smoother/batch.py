@@ -1851,8 +1851,6 @@ def _take_coasted_runs(
                 ctx, solution.states[span], segment.t[span], -1
             )
             jobs.append(_job(local, carried, kinds))
-        if len(jobs) == 1:
-            continue
         base, *trials = _solve_all(jobs)
         best = min(trials, key=lambda trial: _scored(local, trial)[0])
         if _scored(local, best)[0] >= _scored(local, base)[0]:
