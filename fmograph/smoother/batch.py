@@ -1750,9 +1750,11 @@ def _place_junction_hits(
     return plan
 
 
-COAST_RUN_MIN = 3
-"""Frames in a row with a candidate, inside a stretch the filter coasted through, that are tried
-as the ball (``_take_coasted_runs``)."""
+COAST_RUN_MIN = 4
+"""Candidates (none more than a frame apart) inside a stretch the filter coasted through that are
+tried as the ball (``_take_coasted_runs``): a velocity kick and a free bounce schedule thread
+nearly any three detections, clutter among them too (scratch, seeds 10-19 at 60 frames/s with the
+sensor's dropout: 3 took rally 19 from 6.2 to 17.3 cm with two false positives of three)."""
 COAST_SETTLED = 2 * SETTLE_FRAMES
 """Associated states a track has before a coast for its run to be tried: a hit needs the flight
 before it settled (a young track's coast is its start still converging)."""
@@ -1762,8 +1764,8 @@ def _coasted_runs(
     ctx: _Context, segment: FilteredSegment, association: np.ndarray
 ) -> list[tuple[int, int, int, int, np.ndarray]]:
     """(first state of the coast, the first state after it, first and last state of the run, the
-    run's candidates (−1 where a frame has none)) of each run of ≥ COAST_RUN_MIN frames with a
-    candidate, none more than one frame apart, inside a coast of the track (a stretch without an
+    run's candidates (−1 where a frame has none)) of each run of ≥ COAST_RUN_MIN candidates, none
+    more than one frame apart, inside a coast of the track (a stretch without an
     associated candidate between two with one); each frame's most confident candidate stands for it."""
     meas = ctx.meas
     first = int(segment.frame[0])
