@@ -1,5 +1,7 @@
-"""Compiled (numba) kernels of the per-frame online path: the forecast, the filter's
-prediction, the gating update and the window's factors, for one state at a time.
+"""Compiled (numba) kernels of the per-frame online path — the forecast, the filter's
+prediction, the gating update and the window's factors, for one state at a time — and of the
+batch's segment solves: the linearisation of each factor family and the bounce schedule
+(``linearise``, ``schedule``).
 
 A frame of the online smoother asks for a 0.2 s forecast (a dozen RK4 steps, plane tests at
 every node, a 6×6 Jacobian per step), a filter prediction, an EKF update and the GTSAM factors'
