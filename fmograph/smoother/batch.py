@@ -1755,6 +1755,10 @@ COAST_RUN_MIN = 4
 tried as the ball (``_take_coasted_runs``): a velocity kick and a free bounce schedule thread
 nearly any three detections, clutter among them too (scratch, seeds 10-19 at 60 frames/s with the
 sensor's dropout: 3 took rally 19 from 6.2 to 17.3 cm with two false positives of three)."""
+COAST_RUN_DEPTHS = 2
+"""Depths a coasted run needs among its candidates to be tried: without range evidence of its own
+a depthless run can be put anywhere along its rays (mcf4ball's real depthless camera 5: 289 fewer
+detections kept, 279 more of them that other cameras saw rejected as not ballistic)."""
 COAST_SETTLED = 2 * SETTLE_FRAMES
 """Associated states a track has before a coast for its run to be tried: a hit needs the flight
 before it settled (a young track's coast is its start still converging)."""
@@ -1765,8 +1769,9 @@ def _coasted_runs(
 ) -> list[tuple[int, int, int, int, np.ndarray]]:
     """(first state of the coast, the first state after it, first and last state of the run, the
     run's candidates (−1 where a frame has none)) of each run of ≥ COAST_RUN_MIN candidates, none
-    more than one frame apart, inside a coast of the track (a stretch without an
-    associated candidate between two with one); each frame's most confident candidate stands for it."""
+    more than one frame apart and ≥ COAST_RUN_DEPTHS of them with a depth, inside a coast of the
+    track (a stretch without an associated candidate between two with one); each frame's most
+    confident candidate stands for it."""
     meas = ctx.meas
     first = int(segment.frame[0])
     states = len(segment.t)
@@ -1792,7 +1797,9 @@ def _coasted_runs(
             while state < stop and (best[state] >= 0 or (state + 1 < stop and best[state + 1] >= 0)):
                 run_end = state if best[state] >= 0 else run_end
                 state += 1
-            if np.sum(best[run_start : run_end + 1] >= 0) >= COAST_RUN_MIN:
+            run = best[run_start : run_end + 1]
+            depths = np.sum(np.isfinite(meas.depth[run[run >= 0]]))
+            if np.sum(run >= 0) >= COAST_RUN_MIN and depths >= COAST_RUN_DEPTHS:
                 runs.append((int(start), int(stop), run_start, run_end, best[run_start : run_end + 1].copy()))
     return runs
 
