@@ -1,5 +1,5 @@
-"""The batch graph's compiled linearisation and bounce schedule (``fmograph.smoother.compiled.linearise``
-and ``.schedule``) against the ``factors`` paths they replace, bit for bit."""
+"""The batch graph's compiled linearisation and bounce schedule (``fmograph.smoother.compiled.linearise``,
+``.motion.motion_into`` and ``.schedule``) against the ``factors`` paths they replace, bit for bit."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from factors.motion import BallisticModel
 from factors.residuals import bounce_residual, contact_gap_residual, motion_residual
 from fmograph.smoother import graph
 from fmograph.smoother.compiled import linearise as compiled_linearise
+from fmograph.smoother.compiled import motion as compiled_motion
 from fmograph.smoother.compiled import schedule as compiled_schedule
 from fmograph.smoother.compiled.bounce import plane_parts
 from fmograph.smoother.compiled.measurement import rig_array
@@ -45,8 +46,9 @@ def test_motion_into_writes_the_factors_motion_residual(rows: int) -> None:
         np.full((rows, 6), 7.0),
     ]
     A_i, A_j, A_drag, b = blocks
-    compiled_linearise.motion_into(
-        np.array(MODEL._constants), MODEL.max_step, states, dt, listed, A_i, A_j, A_drag, b
+    constants = np.array(MODEL._constants)
+    compiled_motion.motion_into(
+        constants, MODEL.max_step, states[:-1], states[1:], dt, listed, A_i, A_j, A_drag, b
     )
     residual, J_i, J_j, J_drag = motion_residual(MODEL, states[listed], states[listed + 1], dt[listed])
     for ours, expected in ((b, residual), (A_i, J_i), (A_j, J_j), (A_drag, J_drag)):

@@ -248,8 +248,17 @@ def linearise(
     constants = np.array(model._constants)
     if motion.size and bool(np.all(np.isfinite(dt[motion]) & (dt[motion] > 0))):
         # Row by row through the compiled motion map (the same bits as factors' batched path).
-        compiled_linearise.motion_into(
-            constants, model.max_step, states, dt, motion, pair_A_i, pair_A_j, pair_A_drag, pair_b
+        compiled_motion.motion_into(
+            constants,
+            model.max_step,
+            states[:-1],
+            states[1:],
+            dt,
+            motion,
+            pair_A_i,
+            pair_A_j,
+            pair_A_drag,
+            pair_b,
         )
     elif motion.size:
         res, J_i, J_j, J_k = motion_residual(model, states[motion], states[motion + 1], dt[motion])

@@ -106,6 +106,27 @@ def bounce_map(
     ``parts`` (4, 3, 3): n̂n̂ᵀ, I − n̂n̂ᵀ, d R/d e and d R/d μ (``factors._single.PlaneData``).
     """
     slot, before, found = _locate_contact(constants, x, substep, count, normal, offset)
+    return bounce_map_at(
+        constants, x, substep, count, normal, parts, restitution, friction, slot, before, found
+    )
+
+
+@numba.njit(**JIT)
+def bounce_map_at(
+    constants: np.ndarray,
+    x: np.ndarray,
+    substep: float,
+    count: int,
+    normal: np.ndarray,
+    parts: np.ndarray,
+    restitution: float,
+    friction: float,
+    slot: int,
+    before: float,
+    found: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``bounce_map`` through the contact ``_locate_contact`` found for x: (slot, offset in it,
+    whether it is real), for a caller that needs the contact itself too."""
     keep = 1.0 - friction
     reflection = np.empty((3, 3))
     for row in range(3):

@@ -1,4 +1,5 @@
-"""The batch graph's linearisation, family by family, compiled: each kernel writes one factor
+"""The batch graph's linearisation, family by family, compiled (the motion rows are
+``compiled.motion.motion_into``): each kernel writes one factor
 family's unwhitened blocks for the listed intervals straight into the segment's arrays, with the
 bits of the ``factors`` paths the batch took before (tested in ``tests/test_smoother_compiled.py``).
 
@@ -13,54 +14,17 @@ import numba
 import numpy as np
 
 from fmograph.smoother.compiled import JIT
-from fmograph.smoother.compiled.bounce import _locate_contact, bounce_map
+from fmograph.smoother.compiled.bounce import _locate_contact, bounce_map_at
 from fmograph.smoother.compiled.measurement import camera_residual_into
-from fmograph.smoother.compiled.motion import DRAG, PLAIN, _integrate, _state_jacobian, dot3, substep_count
-
-
-@numba.njit(**JIT)
-def _write_pair(
-    row: int,
-    end: np.ndarray,
-    predicted: np.ndarray,
-    d_start: np.ndarray,
-    A_i: np.ndarray,
-    A_j: np.ndarray,
-    b: np.ndarray,
-) -> None:
-    """r = x_j − f(x_i), J_i = −∂f/∂x_i, J_j = I into the row's blocks."""
-    for r in range(6):
-        b[row, r] = end[r] - predicted[r]
-        for c in range(6):
-            A_i[row, r, c] = -d_start[r, c]
-            A_j[row, r, c] = 1.0 if r == c else 0.0
-
-
-@numba.njit(**JIT)
-def motion_into(
-    constants: np.ndarray,
-    max_step: float,
-    states: np.ndarray,
-    dt: np.ndarray,
-    rows: np.ndarray,
-    A_i: np.ndarray,
-    A_j: np.ndarray,
-    A_drag: np.ndarray,
-    b: np.ndarray,
-) -> None:
-    """``factors.residuals.motion_residual`` of the intervals ``rows`` (finite dt > 0) into the
-    segment's (K−1, …) blocks: (r, J_i, J_j, J_drag) at b, A_i, A_j, A_drag."""
-    columns = np.empty((4, 6))
-    kinds = np.array([PLAIN, PLAIN, PLAIN, DRAG])
-    jacobian = np.empty((6, 6))
-    state = np.empty(6)
-    for row in rows:
-        state[:] = states[row]
-        _integrate(constants, state, dt[row], substep_count(dt[row], max_step), columns, kinds)
-        _state_jacobian(columns, jacobian)
-        _write_pair(row, states[row + 1], state, jacobian, A_i, A_j, b)
-        for r in range(6):
-            A_drag[row, r] = -columns[3, r]
+from fmograph.smoother.compiled.motion import (
+    DRAG,
+    PLAIN,
+    _integrate,
+    _state_jacobian,
+    dot3,
+    substep_count,
+    write_pair,
+)
 
 
 @numba.njit(**JIT)
@@ -96,15 +60,16 @@ def bounce_into(
         count = substep_count(dt[row], max_step)
         substep = dt[row] / count
         start = states[row].copy()
-        predicted, jacobian, d_restitution, d_friction, d_k = bounce_map(
-            constants, start, substep, count, normal, offset, parts, restitution, friction
+        # One contact search serves the bounce map and the contact gap.
+        slot, before, found = _locate_contact(constants, start, substep, count, normal, offset)
+        predicted, jacobian, d_restitution, d_friction, d_k = bounce_map_at(
+            constants, start, substep, count, normal, parts, restitution, friction, slot, before, found
         )
-        _write_pair(row, states[row + 1], predicted, jacobian, A_i, A_j, b)
+        write_pair(row, states[row + 1], predicted, jacobian, A_i, A_j, b)
         for r in range(6):
             A_surface[row, r, 0] = -d_restitution[r]
             A_surface[row, r, 1] = -d_friction[r]
             A_drag[row, r] = -d_k[r]
-        _, before, found = _locate_contact(constants, start, substep, count, normal, offset)
         for c in range(6):
             d_gap[row, c] = 0.0
         if found:

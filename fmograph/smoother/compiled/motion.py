@@ -426,36 +426,71 @@ def substep_count(dt: float, max_step: float) -> int:
 
 
 @numba.njit(**JIT)
-def motion_rows(
-    constants: np.ndarray, max_step: float, states: np.ndarray, dt: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``BallisticModel.propagate_with_jacobians`` for (N, 6) states, each over its dt:
-    (next states, d next/d x (N, 6, 6), d next/d drag (N, 6)), the bits of
-    ``factors._single.propagate_with_tangent`` (and so of the batched numpy path) row by row."""
-    rows = states.shape[0]
-    out = states.copy()
-    jacobians = np.empty((rows, 6, 6))
-    d_drag = np.empty((rows, 6))
+def write_pair(
+    row: int,
+    end: np.ndarray,
+    predicted: np.ndarray,
+    d_start: np.ndarray,
+    A_i: np.ndarray,
+    A_j: np.ndarray,
+    b: np.ndarray,
+) -> None:
+    """r = x_j − f(x_i), J_i = −∂f/∂x_i, J_j = I into the row's blocks."""
+    for r in range(6):
+        b[row, r] = end[r] - predicted[r]
+        for c in range(6):
+            A_i[row, r, c] = -d_start[r, c]
+            A_j[row, r, c] = 1.0 if r == c else 0.0
+
+
+@numba.njit(**JIT)
+def motion_into(
+    constants: np.ndarray,
+    max_step: float,
+    starts: np.ndarray,
+    ends: np.ndarray,
+    dt: np.ndarray,
+    rows: np.ndarray,
+    A_i: np.ndarray,
+    A_j: np.ndarray,
+    A_drag: np.ndarray,
+    b: np.ndarray,
+) -> None:
+    """``factors.residuals.motion_residual`` of the pairs ``rows`` (starts[row] → ends[row] over
+    dt[row], finite and > 0) written at those rows: (r, J_i, J_j, J_drag) into b, A_i, A_j, A_drag.
+    ``BallisticModel.propagate_with_jacobians``' bits (``factors._single.propagate_with_tangent``,
+    and so the batched numpy path's) row by row."""
     columns = np.empty((4, 6))
     kinds = np.array([PLAIN, PLAIN, PLAIN, DRAG])
-    for row in range(rows):
-        _integrate(constants, out[row], dt[row], substep_count(dt[row], max_step), columns, kinds)
-        _state_jacobian(columns, jacobians[row])
-        d_drag[row] = columns[3]
-    return out, jacobians, d_drag
+    jacobian = np.empty((6, 6))
+    state = np.empty(6)
+    for row in rows:
+        state[:] = starts[row]
+        _integrate(constants, state, dt[row], substep_count(dt[row], max_step), columns, kinds)
+        _state_jacobian(columns, jacobian)
+        write_pair(row, ends[row], state, jacobian, A_i, A_j, b)
+        for r in range(6):
+            A_drag[row, r] = -columns[3, r]
 
 
 def motion_residual(
     model: BallisticModel, x_i: np.ndarray, x_j: np.ndarray, dt: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``factors.residuals.motion_residual`` for (N, 6) pairs with finite dt > 0, compiled: the
-    same bits.  (r, J_i, J_j, J_drag)."""
-    predicted, d_state, d_drag = motion_rows(
+    """``factors.residuals.motion_residual`` for (N, 6) pairs with finite dt > 0, compiled
+    (``motion_into``): the same bits.  (r, J_i, J_j, J_drag)."""
+    rows = np.asarray(x_i).shape[0]
+    A_i, A_j = np.empty((rows, 6, 6)), np.empty((rows, 6, 6))
+    A_drag, b = np.empty((rows, 6)), np.empty((rows, 6))
+    motion_into(
         np.array(model._constants),
         model.max_step,
         np.ascontiguousarray(x_i, dtype=float),
+        np.ascontiguousarray(x_j, dtype=float),
         np.ascontiguousarray(dt, dtype=float),
+        np.arange(rows),
+        A_i,
+        A_j,
+        A_drag,
+        b,
     )
-    rows = predicted.shape[0]
-    identities = np.broadcast_to(np.eye(6), (rows, 6, 6)).copy()
-    return np.asarray(x_j, dtype=float) - predicted, -d_state, identities, -d_drag
+    return b, A_i, A_j, A_drag
