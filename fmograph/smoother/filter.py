@@ -59,7 +59,8 @@ class Surfaces:
 
     @cached_property
     def bounce_geometry(self) -> tuple[tuple[np.ndarray, float, np.ndarray], ...]:
-        """Per plane (normal, offset, parts) for ``compiled_bounce.bounce_step`` (``plane_parts``)."""
+        """Per plane (normal, offset, parts) for ``compiled_bounce.bounce_step`` and the batch's
+        ``compiled_linearise.bounce_into`` (``plane_parts``)."""
         return tuple(compiled_bounce.plane_parts(plane) for plane in self.planes)
 
     @cached_property

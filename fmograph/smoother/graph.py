@@ -32,7 +32,6 @@ from factors.residuals import (
 )
 from factors.rolling import NORMAL_ROWS
 from fmograph.smoother import banded
-from fmograph.smoother.compiled import bounce as compiled_bounce
 from fmograph.smoother.compiled import linearise as compiled_linearise
 from fmograph.smoother.compiled import motion as compiled_motion
 from fmograph.smoother.compiled import schedule as compiled_schedule
@@ -246,7 +245,9 @@ def linearise(
     # (hit rows keep W = I: their σ is applied here and their velocity rows stay zero).
     motion = np.flatnonzero(kinds == MOTION)
     constants = np.array(model._constants)
-    if motion.size and bool(np.all(np.isfinite(dt[motion]) & (dt[motion] > 0))):
+    # The compiled maps take finite dt > 0 (the numpy paths the rest: repeated timestamps).
+    compiled_dt = np.isfinite(dt) & (dt > 0)
+    if motion.size and bool(np.all(compiled_dt[motion])):
         # Row by row through the compiled motion map (the same bits as factors' batched path).
         compiled_motion.motion_into(
             constants,
@@ -287,8 +288,8 @@ def linearise(
         sel = np.flatnonzero((kinds == BOUNCE) & (planes == plane))
         contact_plane = problem.surfaces.planes[plane]
         # Row by row through factors' one-row path, compiled (the bits of its batched path).
-        if bool(np.all(np.isfinite(dt[sel]) & (dt[sel] > 0))):
-            normal, offset, parts = compiled_bounce.plane_parts(contact_plane)
+        if bool(np.all(compiled_dt[sel])):
+            normal, offset, parts = problem.surfaces.bounce_geometry[plane]
             compiled_linearise.bounce_into(
                 constants,
                 model.max_step,
@@ -324,7 +325,7 @@ def linearise(
     rolls = np.flatnonzero(kinds == ROLL)
     if rolls.size:
         floor = problem.surfaces.planes[rolling_plane(problem.surfaces, model.gravity)]
-        finite = bool(np.all(np.isfinite(dt[rolls]) & (dt[rolls] > 0)))
+        finite = bool(np.all(compiled_dt[rolls]))
         res, J_i, J_j, J_k = rolling_residual(
             model,
             states[rolls],
