@@ -1843,15 +1843,16 @@ def _take_coasted_runs(
             )
         ]
         settled = min(coast_end + SETTLE_FRAMES, b)
+        # The hit tried replaces any the track put inside the coast (two kicks a few frames apart
+        # are a free position jump, HIT_SEPARATION).
+        cleared = solution.kinds.copy()
+        inside = cleared[first:coast_end]
+        inside[inside == HIT] = MOTION
         # The flight after the coast carried back through the bounce model to each interval the
         # hit may lie in (the run may hold a contact, a wall just after the hit, that no line
         # through it has), and to the coast's start with no hit: contacts the filter missed.
         for interval in [None, *range(first, run_start)]:
-            # The hit tried replaces any the track put inside the coast (two kicks a few frames
-            # apart are a free position jump, HIT_SEPARATION).
-            kinds = solution.kinds[a:b].copy()
-            inside = kinds[first - a : coast_end - a]
-            inside[inside == HIT] = MOTION
+            kinds = cleared[a:b].copy()
             if interval is not None:
                 kinds[interval - a] = HIT
             carried = solution.states[a : b + 1].copy()
@@ -1864,9 +1865,7 @@ def _take_coasted_runs(
         best = min(trials, key=lambda trial: _scored(local, trial)[0])
         if _scored(local, best)[0] >= _scored(local, base)[0]:
             continue
-        plan = _HitPlan.start(solution)
-        replaced = plan.kinds[first:coast_end]
-        replaced[replaced == HIT] = MOTION
+        plan = _HitPlan(cleared, solution.states.copy(), solution.planes.copy())
         plan.splice(a, best)
         taken = _with_hits(trial_problem, solution, plan)
         if taken is not solution:
