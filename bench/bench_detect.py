@@ -2,7 +2,7 @@
 
 Like the paper's Tables 1 and 2 (detector accuracy and speed at 640×384 and 1248×704), for
 the classical detector and the learned one (when ``data/detector_tracknet.pt`` exists).  Each
-scenario's shot (seed ``--seed``; the shipped weights were trained on seeds 1-3) is rendered
+scenario's shot (seed ``--seed``; the shipped weights were trained on seeds 1-3 and 5-8) is rendered
 with the 720p ZED camera's field of view at each image size, written as a recording (mp4 +
 depth PNGs + YOLO labels) and read back, so frames carry the video codec's artefacts.
 

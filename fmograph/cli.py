@@ -584,11 +584,19 @@ def _add_train_detector(subparsers: argparse._SubParsersAction[argparse.Argument
     )
     parser.add_argument("recordings", nargs="+", metavar="RECORDING", help="recording folders with labels/")
     parser.add_argument("--out", required=True, metavar="WEIGHTS", help="weights file (.pt) to write")
-    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--epochs", type=int, default=40)
     parser.add_argument("--steps", type=int, default=40, help="steps per epoch")
     parser.add_argument("--batch", type=int, default=24, help="crops per step")
     parser.add_argument("--crop", type=int, default=128, help="crop size (network-input pixels)")
     parser.add_argument("--minutes", type=float, help="stop after this much wall time (weights are saved)")
+    parser.add_argument(
+        "--hard-share", type=float, default=0.25,
+        help="share of crops centred on the network's own false positives, mined during training (0: none)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--mine-at", metavar="EPOCHS",
+        help="comma-separated epochs after which false positives are mined (default: after 3/8 and 3/4)",
+    )  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, help="torch CPU threads")
     parser.set_defaults(handler=_run_train_detector, parser=parser)
@@ -599,6 +607,12 @@ def _run_train_detector(args: argparse.Namespace) -> int:
 
     if min(args.epochs, args.steps, args.batch) < 1 or args.crop < 16:
         args.parser.error("--epochs, --steps and --batch must be positive, --crop at least 16")
+    if not 0.0 <= args.hard_share <= 0.3:
+        args.parser.error("--hard-share must lie in [0, 0.3] (0.7 of the crops hold a ball)")
+    try:
+        mine_at = None if args.mine_at is None else [int(part) for part in args.mine_at.split(",") if part]
+    except ValueError:
+        args.parser.error(f"--mine-at: not comma-separated epochs: {args.mine_at!r}")
     report = train_detector(
         args.recordings,
         args.out,
@@ -610,6 +624,8 @@ def _run_train_detector(args: argparse.Namespace) -> int:
         threads=args.threads,
         time_limit=None if args.minutes is None else 60.0 * args.minutes,
         log=lambda line: print(f"fmograph train-detector: {line}", file=sys.stderr),
+        hard_share=args.hard_share,
+        mining_epochs=mine_at,
     )
     print(
         f"fmograph train-detector: {report.recordings} recordings ({report.labelled_frames} of "

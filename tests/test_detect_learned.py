@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from synthetic_rgbd import ball_clip
+from torch import nn
 
 from fmograph.detect.learned import (
     DEFAULT_WEIGHTS,
@@ -17,11 +18,14 @@ from fmograph.detect.learned import (
     LearnedOptions,
     NetworkConfig,
     TrackNetLite,
+    _Clip,
+    _sample,
     _targets,
     detector_loss,
     extract_peaks,
     input_size,
     load_weights,
+    mine_false_positives,
     save_weights,
     train_detector,
 )
@@ -112,6 +116,67 @@ def test_training_reduces_the_loss_and_weights_round_trip(tmp_path: Path) -> Non
     assert np.all(detections.w > 0) and np.all((detections.conf >= 0) & (detections.conf <= 1))
 
 
+class _FixedHeat(nn.Module):
+    """A stand-in network whose heat map peaks at given input pixels (u, v), the same every frame."""
+
+    def __init__(self, points: list[tuple[float, float]]) -> None:
+        super().__init__()
+        self.points = points
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        batch, _, height, width = frames.shape
+        output = torch.full((batch, 5, height // 2, width // 2), -10.0)
+        output[:, 1:] = 0.0
+        for u, v in self.points:
+            output[:, 0, int(v // 2), int(u // 2)] = 3.0
+        return output
+
+
+def test_mining_returns_the_peaks_away_from_the_labelled_ball() -> None:
+    frames = np.zeros((4, 64, 96, 3), np.uint8)
+    ball = np.array([[41.0, 21.0, 4.0, 4.0]])
+    boxes = [ball, ball, np.zeros((0, 4)), ball]
+    clips = [_Clip(frames, boxes)]
+    model = _FixedHeat([(41.0, 21.0), (81.0, 51.0)]).train()
+    mined = mine_false_positives(model, clips, threshold=0.5, radius=3.0, batch_size=3)
+    # Every frame's far peak is a false positive; the one on the ball counts only where no ball is labelled.
+    far = mined[np.hypot(mined[:, 2] - 81.0, mined[:, 3] - 51.0) < 1.5]
+    near = mined[np.hypot(mined[:, 2] - 41.0, mined[:, 3] - 21.0) < 1.5]
+    assert far[:, 1].tolist() == [0, 1, 2, 3] and near[:, 1].tolist() == [2]
+    assert len(mined) == 5 and np.all(mined[:, 0] == 0)
+    assert model.training  # the network is handed back in the mode it came in
+
+
+def test_hard_negative_crops_hold_the_mined_spot() -> None:
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (5, 96, 160, 3), dtype=np.uint8)
+    clip = _Clip(frames, [np.array([[20.0, 20.0, 4.0, 4.0]])] * 5)
+    hard = np.array([[0.0, 3.0, 130.0, 70.0]])
+    for _ in range(20):
+        stacked, heat, _, mask = _sample([clip], 48, rng, ball_share=0.0, hard_negatives=hard, hard_share=1.0)
+        assert stacked.shape == (9, 48, 48)
+        # The crop is the one around (130, 70) (far from the ball: no positive in its targets).
+        assert mask.sum() == 0 and heat.max() < 0.01
+    # Without hard negatives the same call falls back to crops anywhere.
+    stacked, *_ = _sample([clip], 48, rng, ball_share=0.0, hard_negatives=None, hard_share=1.0)
+    assert stacked.shape == (9, 48, 48)
+
+
+def test_training_with_mining_records_what_it_mined(tmp_path: Path) -> None:
+    clip = ball_clip(8, seed=2)
+    write_recording(tmp_path / "clip", clip)
+    report = train_detector(
+        [tmp_path / "clip"], tmp_path / "w.pt", epochs=3, steps_per_epoch=2, batch_size=4, crop=48,
+        config=TINY, log=None, hard_share=0.2, mining_epochs=(1, 2), mining_threshold=0.0,
+    )  # fmt: skip
+    _, notes = load_weights(tmp_path / "w.pt")
+    # Threshold 0: every frame's peaks away from the ball are mined, at both mining epochs.
+    assert len(notes["mined_false_positives"]) == 2 and min(notes["mined_false_positives"]) >= 8
+    assert notes["hard_share"] == 0.2 and report.steps == 6
+    with pytest.raises(ValueError, match="hard_share"):
+        train_detector([tmp_path / "clip"], tmp_path / "x.pt", epochs=1, hard_share=0.5, log=None)
+
+
 def test_detector_batches_and_edges_match_single_frames() -> None:
     torch.manual_seed(0)
     model = TrackNetLite(TINY).eval()
@@ -168,3 +233,20 @@ def test_shipped_weights_find_the_ball_on_a_rendered_recording(tmp_path: Path) -
         np.column_stack([labels.u, labels.v]), 5.0,
     )  # fmt: skip
     assert metrics["recall"] >= 0.8 and metrics["precision"] >= 0.8, metrics
+
+
+def test_train_detector_command_mines_and_rejects_bad_options(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from fmograph.cli import main
+
+    write_recording(tmp_path / "clip", ball_clip(6, seed=4))
+    base = ["train-detector", str(tmp_path / "clip"), "--out", str(tmp_path / "w.pt"), "--epochs", "2",
+            "--steps", "1", "--batch", "2", "--crop", "32"]  # fmt: skip
+    assert main([*base, "--mine-at", "1", "--hard-share", "0.2"]) == 0
+    _, notes = load_weights(tmp_path / "w.pt")
+    assert notes["steps"] == 2 and notes["hard_share"] == 0.2 and len(notes["mined_false_positives"]) == 1
+    capsys.readouterr()
+    assert main([*base, "--mine-at", "one"]) == 2
+    assert "--mine-at" in capsys.readouterr().err
+    assert main([*base, "--hard-share", "0.5"]) == 2

@@ -18,7 +18,11 @@ Weights live in ``data/detector_tracknet.pt`` (a dict of tensors plus its
 configuration, loaded with ``torch.load(weights_only=True)``; nothing is ever
 downloaded).  Train them with :func:`train_detector` on recordings rendered by
 the simulator (``labels/NNNNNN.txt`` YOLO boxes), with colour jitter, noise,
-flips and time reversal.
+flips and time reversal, and with hard negatives: part of the crops are
+centred on the network's own false positives, mined from the training frames
+during training (:func:`mine_false_positives`) — a player's swinging arm or
+head beside a far, few-pixel ball is what it confuses, and random crops rarely
+land there.
 """
 
 from __future__ import annotations
@@ -405,14 +409,66 @@ def detector_loss(
     return heat_loss + offset_loss + 0.1 * size_loss
 
 
+def _triple_indices(index: int, count: int) -> list[int]:
+    """Frames t−1, t, t+1 of a clip, a clip's end standing in for its missing neighbour."""
+    return [max(index - 1, 0), index, min(index + 1, count - 1)]
+
+
+def mine_false_positives(
+    model: TrackNetLite, clips: Sequence[_Clip], threshold: float, radius: float, batch_size: int = 8
+) -> np.ndarray:
+    """Where the network fires away from every labelled ball: rows (clip, frame, u, v) in input pixels.
+
+    Bootstrapping (Sung & Poggio's hard-negative mining): random crops rarely land
+    on the few things that look like a ball — a player's hand or racquet swinging
+    past a far, few-pixel ball — so :func:`train_detector` centres a share of its
+    crops on these.  A peak within ``radius`` pixels (or half the box) of a label
+    is the ball, not a false positive.
+    """
+    was_training = model.training
+    model.eval()
+    found: list[tuple[int, int, float, float]] = []
+    with torch.inference_mode():
+        for clip_index, clip in enumerate(clips):
+            count = len(clip.frames)
+            for start in range(0, count, batch_size):
+                indices = range(start, min(start + batch_size, count))
+                stacked = np.stack([stack_frames(clip.frames[_triple_indices(i, count)]) for i in indices])
+                peaks = extract_peaks(model(torch.from_numpy(stacked)), threshold, max_candidates=5)
+                for index, frame_peaks in zip(indices, peaks, strict=True):
+                    boxes = clip.boxes[index]
+                    for u, v in zip(frame_peaks.u, frame_peaks.v, strict=True):
+                        if len(boxes):
+                            reach = np.maximum(radius, 0.5 * boxes[:, 2:4].max(axis=1))
+                            if np.any(np.hypot(boxes[:, 0] - u, boxes[:, 1] - v) <= reach):
+                                continue
+                        found.append((clip_index, index, float(u), float(v)))
+    model.train(was_training)
+    return np.array(found, dtype=float).reshape(-1, 4)
+
+
 def _sample(
-    clips: list[_Clip], crop: int, rng: np.random.Generator, ball_share: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One augmented training example: (9, crop, crop) frames and its targets."""
+    clips: list[_Clip], crop: int, rng: np.random.Generator, ball_share: float,
+    hard_negatives: np.ndarray | None = None, hard_share: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """One augmented training example: (9, crop, crop) frames and its targets.
+
+    ``ball_share`` of the crops hold a labelled ball, ``hard_share`` are centred
+    near one of ``hard_negatives`` (rows of :func:`mine_false_positives`; the
+    crop keeps any ball it happens to hold), the rest lie anywhere.
+    """
+    draw = rng.random()
+    if hard_negatives is not None and len(hard_negatives) and draw >= 1.0 - hard_share:
+        clip_index, index, u, v = hard_negatives[int(rng.integers(len(hard_negatives)))]
+        clip, index = clips[int(clip_index)], int(index)
+        height, width = clip.frames.shape[1:3]
+        x0 = int(np.clip(u - rng.uniform(0.15, 0.85) * crop, 0, max(width - crop, 0)))
+        y0 = int(np.clip(v - rng.uniform(0.15, 0.85) * crop, 0, max(height - crop, 0)))
+        return _augmented(clip, index, x0, y0, crop, rng)
     clip = clips[int(rng.integers(len(clips)))]
     count, height, width = clip.frames.shape[:3]
     labelled = [i for i, boxes in enumerate(clip.boxes) if len(boxes)]
-    if labelled and rng.random() < ball_share:
+    if labelled and draw < ball_share:
         index = labelled[int(rng.integers(len(labelled)))]
         u, v = clip.boxes[index][0, :2]
         x0 = int(np.clip(u - rng.uniform(0.15, 0.85) * crop, 0, max(width - crop, 0)))
@@ -421,7 +477,14 @@ def _sample(
         index = int(rng.integers(count))
         x0 = int(rng.integers(0, max(width - crop, 0) + 1))
         y0 = int(rng.integers(0, max(height - crop, 0) + 1))
-    neighbours = [max(index - 1, 0), index, min(index + 1, count - 1)]
+    return _augmented(clip, index, x0, y0, crop, rng)
+
+
+def _augmented(
+    clip: _Clip, index: int, x0: int, y0: int, crop: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The crop at (x0, y0) of frame ``index`` and its neighbours, augmented, with its targets."""
+    neighbours = _triple_indices(index, len(clip.frames))
     if rng.random() < 0.05:  # as at a clip's ends, where a frame stands in for its missing neighbour
         neighbours[0 if rng.random() < 0.5 else 2] = index
     if rng.random() < 0.5:  # time runs either way for appearance
@@ -465,6 +528,10 @@ def train_detector(
     time_limit: float | None = None,
     log: Callable[[str], None] | None = print,
     initial: TrackNetLite | None = None,
+    hard_share: float = 0.25,
+    mining_epochs: Sequence[int] | None = None,
+    mining_threshold: float = 0.2,
+    mining_radius: float = 3.0,
 ) -> TrainingReport:
     """Train the heat-map network on rendered recordings (folders with ``labels/``); save to ``out_path``.
 
@@ -472,12 +539,21 @@ def train_detector(
     labelled ball, the rest anywhere) with augmentation; AdamW with a cosine
     learning-rate decay over ``epochs × steps_per_epoch`` steps.  ``time_limit``
     (seconds) stops early (the weights so far are saved).  ``initial`` continues
-    from a network instead of random weights.
+    from a network instead of random weights.  After each epoch in
+    ``mining_epochs`` (counted from 1) the network is run over every training
+    frame and its false positives above ``mining_threshold``
+    (:func:`mine_false_positives`) replace the hard negatives that ``hard_share``
+    of the later crops are centred on; by default after 3/8 of the epochs (the
+    loss has mostly settled) and after 3/4 (time left to learn the second set).
     """
     if not data_dirs:
         raise InputError("<data_dirs>", None, None, "no training recordings given")
     if epochs < 1 or steps_per_epoch < 1 or batch_size < 1 or crop < 16:
         raise ValueError("epochs, steps_per_epoch and batch_size must be positive, crop at least 16")
+    if not 0.0 <= hard_share <= 1.0 - ball_share:
+        raise ValueError("hard_share must lie in [0, 1 - ball_share]")
+    if mining_epochs is None:
+        mining_epochs = (3 * epochs // 8, 3 * epochs // 4)
     started = time.perf_counter()
     if threads is not None:
         torch.set_num_threads(threads)
@@ -492,11 +568,15 @@ def train_detector(
         optimiser, max_lr=learning_rate, total_steps=total_steps, pct_start=0.05
     )
     losses: list[float] = []
+    hard_negatives: np.ndarray | None = None
+    mined: list[int] = []
     step = 0
     for epoch in range(epochs):
         epoch_losses = []
         for _ in range(steps_per_epoch):
-            samples = [_sample(clips, crop, rng, ball_share) for _ in range(batch_size)]
+            samples = [
+                _sample(clips, crop, rng, ball_share, hard_negatives, hard_share) for _ in range(batch_size)
+            ]
             inputs, heat, regression, mask = (
                 torch.from_numpy(np.stack(part)) for part in zip(*samples, strict=True)
             )
@@ -512,6 +592,11 @@ def train_detector(
         losses.append(float(np.mean(epoch_losses)))
         if log is not None:
             log(f"epoch {epoch + 1}/{epochs}: loss {losses[-1]:.4f} ({time.perf_counter() - started:.0f} s)")
+        if epoch + 1 in mining_epochs and epoch + 1 < epochs and hard_share > 0.0:
+            hard_negatives = mine_false_positives(model, clips, mining_threshold, mining_radius)
+            mined.append(len(hard_negatives))
+            if log is not None:
+                log(f"mined {len(hard_negatives)} false positives ({time.perf_counter() - started:.0f} s)")
         if time_limit is not None and time.perf_counter() - started > time_limit:
             if log is not None:
                 log(f"time limit {time_limit:.0f} s reached after {step} of {total_steps} steps")
@@ -525,6 +610,8 @@ def train_detector(
         "crop": crop,
         "seconds": seconds,
         "final_loss": losses[-1],
+        "hard_share": hard_share,
+        "mined_false_positives": mined,
         "config": asdict(model.config),
     }
     save_weights(out_path, model, notes)
