@@ -590,12 +590,12 @@ def _add_train_detector(subparsers: argparse._SubParsersAction[argparse.Argument
     parser.add_argument("--crop", type=int, default=128, help="crop size (network-input pixels)")
     parser.add_argument("--minutes", type=float, help="stop after this much wall time (weights are saved)")
     parser.add_argument(
-        "--hard-share", type=float, default=0.25,
+        "--hard-share", type=float, default=0.3,
         help="share of crops centred on the network's own false positives, mined during training (0: none)",
     )  # fmt: skip
     parser.add_argument(
         "--mine-at", metavar="EPOCHS",
-        help="comma-separated epochs after which false positives are mined (default: after 3/8 and 3/4)",
+        help="comma-separated epochs after which false positives are mined (default: each quarter but last)",
     )  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, help="torch CPU threads")

@@ -107,6 +107,7 @@ def test_training_reduces_the_loss_and_weights_round_trip(tmp_path: Path) -> Non
     assert report.last_loss < 0.85 * report.first_loss, report.losses
     model, notes = load_weights(tmp_path / "w.pt")
     assert model.config == TINY and notes["steps"] == 30
+    assert len(notes["mined_false_positives"]) == 3  # by default after each quarter of 5 epochs: 1, 2, 3
     detector = LearnedDetector(
         LearnedOptions(weights=str(tmp_path / "w.pt"), threshold=0.0, max_candidates=2)
     )

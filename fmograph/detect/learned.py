@@ -528,7 +528,7 @@ def train_detector(
     time_limit: float | None = None,
     log: Callable[[str], None] | None = print,
     initial: TrackNetLite | None = None,
-    hard_share: float = 0.25,
+    hard_share: float = 0.3,
     mining_epochs: Sequence[int] | None = None,
     mining_threshold: float = 0.2,
     mining_radius: float = 3.0,
@@ -543,8 +543,8 @@ def train_detector(
     ``mining_epochs`` (counted from 1) the network is run over every training
     frame and its false positives above ``mining_threshold``
     (:func:`mine_false_positives`) replace the hard negatives that ``hard_share``
-    of the later crops are centred on; by default after 3/8 of the epochs (the
-    loss has mostly settled) and after 3/4 (time left to learn the second set).
+    of the later crops are centred on; by default after each quarter of the
+    epochs but the last (the shipped weights' recipe: 10, 20 and 30 of 40).
     """
     if not data_dirs:
         raise InputError("<data_dirs>", None, None, "no training recordings given")
@@ -553,7 +553,7 @@ def train_detector(
     if not 0.0 <= hard_share <= 1.0 - ball_share:
         raise ValueError("hard_share must lie in [0, 1 - ball_share]")
     if mining_epochs is None:
-        mining_epochs = (3 * epochs // 8, 3 * epochs // 4)
+        mining_epochs = tuple(quarter * epochs // 4 for quarter in (1, 2, 3))
     started = time.perf_counter()
     if threads is not None:
         torch.set_num_threads(threads)
