@@ -4,8 +4,9 @@ Renders the training recordings with the simulator — scenarios 1-5 and a 2.5 s
 at 720p and at VGA, with seeds 1, 2 and 5-8, and scenarios 1, 3, 4, 5 at VGA with seed 3
 (benchmarks and tests use seeds 0, 4 and 11) — then trains
 :func:`fmograph.detect.learned.train_detector` for 40 epochs of 40 steps of 24 crops (128 px)
-on two CPU threads, a quarter of the crops centred on the network's own false positives,
-mined after epochs 15 and 30.  Both resolutions matter: the network sees 720p frames
+on two CPU threads, 30 % of the crops centred on the network's own false positives, mined
+after epochs 10, 20 and 30; then fits the disc map (:func:`fmograph.detect.learned.fit_disc_head`,
+400 steps, the rest of the network frozen).  Both resolutions matter: the network sees 720p frames
 downscaled and VGA frames nearly at their own size, and each carries its own blur and codec
 artefacts.  Not part of ``make bench``.
 
@@ -19,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from fmograph.detect.learned import DEFAULT_WEIGHTS, train_detector
+from fmograph.detect.learned import DEFAULT_WEIGHTS, fit_disc_head, load_weights, save_weights, train_detector
 from fmograph.sim.render import render_recording
 from fmograph.sim.scenarios import make_scenario
 
@@ -55,8 +56,13 @@ def main(argv: list[str] | None = None) -> int:
             learning_rate=3e-3, seed=0, threads=args.threads, time_limit=60.0 * args.minutes,
             hard_share=0.3, mining_epochs=(10, 20, 30),
         )  # fmt: skip
+        # Second stage: the disc map (the ball's diameter, streak taken out) on the frozen network.
+        model, notes = load_weights(args.out)
+        model, disc_error = fit_disc_head(model, recordings, steps=400, seed=0, threads=args.threads)
+        save_weights(args.out, model, {**notes, "disc_head": {"steps": 400, "final_error": disc_error}})
     loss = f"loss {report.first_loss:.3f} → {report.last_loss:.3f}"
-    print(f"{report.steps} steps in {report.seconds:.0f} s, {loss} → {args.out}")
+    disc = f"disc |log error| {disc_error:.3f}"
+    print(f"{report.steps} steps in {report.seconds:.0f} s, {loss}, {disc} → {args.out}")
     return 0
 
 

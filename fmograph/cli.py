@@ -597,16 +597,22 @@ def _add_train_detector(subparsers: argparse._SubParsersAction[argparse.Argument
         "--mine-at", metavar="EPOCHS",
         help="comma-separated epochs after which false positives are mined (default: each quarter but last)",
     )  # fmt: skip
+    parser.add_argument(
+        "--disc-steps", type=int, default=400,
+        help="steps fitting the disc map (the ball's diameter, for the depth sampler; needs ball_render.csv)",
+    )  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, help="torch CPU threads")
     parser.set_defaults(handler=_run_train_detector, parser=parser)
 
 
 def _run_train_detector(args: argparse.Namespace) -> int:
-    from fmograph.detect.learned import train_detector
+    from fmograph.detect.learned import fit_disc_head, load_weights, save_weights, train_detector
 
     if min(args.epochs, args.steps, args.batch) < 1 or args.crop < 16:
         args.parser.error("--epochs, --steps and --batch must be positive, --crop at least 16")
+    if args.disc_steps < 0:
+        args.parser.error("--disc-steps must not be negative")
     if not 0.0 <= args.hard_share <= 0.3:
         args.parser.error("--hard-share must lie in [0, 0.3] (0.7 of the crops hold a ball)")
     try:
@@ -627,6 +633,18 @@ def _run_train_detector(args: argparse.Namespace) -> int:
         hard_share=args.hard_share,
         mining_epochs=mine_at,
     )
+    if args.disc_steps > 0:
+        model, notes = load_weights(args.out)
+        try:
+            model, disc_error = fit_disc_head(
+                model, args.recordings, args.disc_steps, seed=args.seed, threads=args.threads,
+                log=lambda line: print(f"fmograph train-detector: {line}", file=sys.stderr),
+            )  # fmt: skip
+        except InputError as error:  # recordings without the renderer's truth: the weights stay box-only
+            print(f"fmograph train-detector: disc map not fitted: {error}", file=sys.stderr)
+        else:
+            disc = {"steps": args.disc_steps, "final_error": disc_error}
+            save_weights(args.out, model, {**notes, "disc_head": disc})
     print(
         f"fmograph train-detector: {report.recordings} recordings ({report.labelled_frames} of "
         f"{report.frames} frames labelled), {report.steps} steps in {report.seconds:.0f} s, loss "

@@ -148,8 +148,9 @@ def sample_depth(
     get NaN (depth and σ); the caller counts them.
 
     ``radius_px`` is the ball's measured image radius when the detector knows it
-    (the width across a motion streak); by default half the box's short side
-    less half a pixel, which a diagonal streak's box still overstates.
+    (the width across a motion streak); by default, and where it is NaN, half
+    the box's short side less half a pixel, which a diagonal streak's box still
+    overstates.
     """
     if method not in DEPTH_METHODS:
         raise ValueError(f"unknown depth method {method!r}; expected one of {', '.join(DEPTH_METHODS)}")
@@ -158,10 +159,12 @@ def sample_depth(
         raise ValueError(f"depth image must be 2-D, got shape {depth_image.shape}")
     u, v, w, h = (np.atleast_1d(np.asarray(a, float)) for a in (u, v, w, h))
     u, v, w, h = np.broadcast_arrays(u, v, w, h)
+    # A box drawn around an anti-aliased ball spans about its diameter plus one pixel.
+    from_box = np.maximum(0.5 * (np.minimum(w, h) - 1.0), 0.5)
     if radius_px is None:
-        # A box drawn around an anti-aliased ball spans about its diameter plus one pixel.
-        radius_px = np.maximum(0.5 * (np.minimum(w, h) - 1.0), 0.5)
+        radius_px = from_box
     radius_px = np.broadcast_to(np.asarray(radius_px, float), u.shape)
+    radius_px = np.where(np.isfinite(radius_px) & (radius_px > 0), radius_px, from_box)
     noise = noise or StereoNoise()
     options = options or ClusterOptions()
     if method == "centre":

@@ -142,6 +142,12 @@ def test_measured_radius_overrides_box_for_streaks(scene: Scene) -> None:
     assert np.isnan(sample_depth(image, u, v, box_side, box_side, scene)[0][0])
     depth, _ = sample_depth(image, u, v, box_side, box_side, scene, radius_px=radius)
     assert depth[0] == pytest.approx(surface_depth(scene, centre[None])[0], abs=0.005)
+    # Where the detector has no measured radius (NaN), the box's short side stands in for it.
+    both, _ = sample_depth(
+        image, np.array([u, u]), np.array([v, v]), box_side, box_side, scene,
+        radius_px=np.array([radius, np.nan]),
+    )  # fmt: skip
+    assert both[0] == depth[0] and np.isnan(both[1])
 
 
 def test_centre_method_reads_the_pixel_under_the_centre(scene: Scene) -> None:

@@ -23,6 +23,7 @@ from fmograph.detect.learned import (
     _targets,
     detector_loss,
     extract_peaks,
+    fit_disc_head,
     input_size,
     load_weights,
     mine_false_positives,
@@ -30,6 +31,7 @@ from fmograph.detect.learned import (
     train_detector,
 )
 from fmograph.errors import InputError
+from fmograph.io.scene import write_scene
 
 TINY = NetworkConfig(channels=(8, 12, 16), input_width=320)
 
@@ -247,7 +249,52 @@ def test_train_detector_command_mines_and_rejects_bad_options(
     assert main([*base, "--mine-at", "1", "--hard-share", "0.2"]) == 0
     _, notes = load_weights(tmp_path / "w.pt")
     assert notes["steps"] == 2 and notes["hard_share"] == 0.2 and len(notes["mined_false_positives"]) == 1
-    capsys.readouterr()
+    # No ball_render.csv: the weights are kept without a disc map, and the command says so.
+    assert "disc map not fitted" in capsys.readouterr().err and "disc_head" not in notes
     assert main([*base, "--mine-at", "one"]) == 2
     assert "--mine-at" in capsys.readouterr().err
     assert main([*base, "--hard-share", "0.5"]) == 2
+
+
+def test_the_disc_head_learns_the_rendered_diameter_and_leaves_the_rest_alone(tmp_path: Path) -> None:
+    clip = ball_clip(10, seed=5)
+    write_recording(tmp_path / "clip", clip)
+    cam = clip.scene.camera
+    # The renderer's truth: the ball's near-surface depth, hence its disc (here 2·radius_px).
+    depth = cam.fx * clip.scene.ball.radius / clip.radius_px - clip.scene.ball.radius
+    rows = ["frame,surface_depth"] + [f"{i},{z:.6f}" for i, z in enumerate(depth)]
+    (tmp_path / "clip" / "ball_render.csv").write_text("\n".join(rows) + "\n")
+    write_scene(tmp_path / "clip" / "scene.json", clip.scene)
+    torch.manual_seed(0)
+    model = TrackNetLite(TINY).eval()
+    frames = torch.rand(1, 9, 64, 96)
+    with torch.no_grad():
+        before = model(frames)
+    fitted, error = fit_disc_head(model, [tmp_path / "clip"], steps=60, batch_size=6, crop=48, log=None)
+    assert fitted.config.disc and fitted.disc_head is not None and model.disc_head is None
+    with torch.no_grad():
+        after = fitted(frames)
+    assert after.shape[1] == 6 and torch.equal(after[:, :5], before)  # heat, offsets and boxes bit for bit
+    assert error < 0.5  # mean |log diameter error| at the ball's cell
+    save_weights(tmp_path / "disc.pt", fitted)
+    loaded, _ = load_weights(tmp_path / "disc.pt")
+    assert loaded.config.disc
+    # Without the renderer's truth there is nothing to fit.
+    (tmp_path / "clip" / "ball_render.csv").unlink()
+    with pytest.raises(InputError, match="ball_render"):
+        fit_disc_head(model, [tmp_path / "clip"], steps=2, log=None)
+
+
+def test_the_disc_map_reaches_the_depth_sampler() -> None:
+    model = _FixedHeat([(41.0, 21.0)])
+
+    class WithDisc(nn.Module):
+        def forward(self, frames: torch.Tensor) -> torch.Tensor:
+            output = model(frames)
+            disc = torch.full_like(output[:, :1], math.log(3.0))
+            return torch.cat([output, disc], dim=1)
+
+    (peaks,) = extract_peaks(WithDisc()(torch.zeros(1, 9, 64, 96)), threshold=0.5, max_candidates=3)
+    assert peaks.disc.tolist() == pytest.approx([3.0])
+    (plain,) = extract_peaks(model(torch.zeros(1, 9, 64, 96)), threshold=0.5, max_candidates=3)
+    assert np.isnan(plain.disc).all()

@@ -76,6 +76,7 @@ class Candidate:
     conf: float
     depth: float = float("nan")
     depth_sigma: float = float("nan")
+    radius_px: float = float("nan")  # the ball's disc radius where the detector measures it (not the box's)
 
 
 @dataclass
@@ -130,12 +131,11 @@ def attach_depth(
         np.array([c.h for c in candidates]),
         scene,
         method,
+        radius_px=np.array([c.radius_px for c in candidates]),
         background=background,
     )
-    return [
-        Candidate(c.u, c.v, c.w, c.h, c.conf, float(d), float(s))
-        for c, d, s in zip(candidates, depth, sigma, strict=True)
-    ]
+    samples = zip(candidates, depth, sigma, strict=True)
+    return [replace(c, depth=float(d), depth_sigma=float(s)) for c, d, s in samples]
 
 
 def suppress_duplicates(candidates: list[Candidate]) -> tuple[list[Candidate], int]:

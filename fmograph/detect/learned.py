@@ -4,9 +4,11 @@ Input: frames t−1, t, t+1, each downscaled to ``input_width`` pixels wide (640
 by default, height to keep the aspect ratio, rounded to a multiple of 8) and
 stacked into 9 channels; the motion between them is what makes a few-pixel
 ball stand out from a ball-coloured patch of wall.  Output, at half that
-resolution (CenterNet-style): a ball heat map, a sub-cell offset and the log
-box size.  Peaks of the heat map (3×3 local maxima above ``threshold``) are the
-candidates and their heat is the confidence.
+resolution (CenterNet-style): a ball heat map, a sub-cell offset, the log box
+size and, with ``NetworkConfig.disc``, the log diameter of the ball's disc
+(:func:`fit_disc_head`): a box spans the streak over the exposure, the disc is
+what the depth sampler's size test needs.  Peaks of the heat map (3×3 local
+maxima above ``threshold``) are the candidates and their heat is the confidence.
 
 The network is an encoder-decoder of ~80 k parameters (16-32-48 channels, a
 stride-2 stem, two poolings, skip connections): small enough to train on the
@@ -57,7 +59,7 @@ from fmograph.model import Detections, Scene
 WEIGHTS_FORMAT = "fmograph-tracknet-v1"
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "data" / "detector_tracknet.pt"
 OUTPUT_STRIDE = 2
-_HEAT, _OFFSET_X, _OFFSET_Y, _LOG_W, _LOG_H = range(5)
+_HEAT, _OFFSET_X, _OFFSET_Y, _LOG_W, _LOG_H, _LOG_DISC = range(6)
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,7 @@ class NetworkConfig:
     channels: tuple[int, int, int] = (16, 32, 48)
     frames: int = 3
     input_width: int = 640
+    disc: bool = False  # a sixth map: the ball's disc diameter, streak taken out (fit_disc_head)
 
 
 def _conv(inputs: int, outputs: int, stride: int = 1) -> nn.Sequential:
@@ -93,9 +96,15 @@ class TrackNetLite(nn.Module):
         with torch.no_grad():  # start with a low ball prior (focal-loss practice): p ≈ 0.01
             self.head.bias.zero_()
             self.head.bias[_HEAT] = -4.6
+        self.disc_head = (
+            nn.Sequential(nn.Conv2d(c1, 8, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(8, 1, 1))
+            if self.config.disc
+            else None
+        )
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        """(B, 3·frames, H, W) in [0, 1] → (B, 5, H/2, W/2): heat logit, offset x, y, log w, log h."""
+        """(B, 3·frames, H, W) in [0, 1] → (B, 5 or 6, H/2, W/2): heat logit, offset x, y, log w, log h
+        (the box: the ball's streak over the exposure) and, with ``config.disc``, log disc diameter."""
         half = self.stem(frames)
         quarter = self.down1(functional.max_pool2d(half, 2))
         eighth = self.down2(functional.max_pool2d(quarter, 2))
@@ -103,7 +112,9 @@ class TrackNetLite(nn.Module):
         up = self.up1(torch.cat([up, quarter], dim=1))
         up = functional.interpolate(up, size=half.shape[-2:], mode="nearest")
         up = self.up2(torch.cat([up, half], dim=1))
-        return self.head(up)
+        if self.disc_head is None:
+            return self.head(up)
+        return torch.cat([self.head(up), self.disc_head(up)], dim=1)
 
 
 def input_size(width: int, height: int, input_width: int) -> tuple[int, int]:
@@ -136,6 +147,7 @@ class Peaks:
     w: np.ndarray
     h: np.ndarray
     conf: np.ndarray
+    disc: np.ndarray  # disc diameter (NaN from a network without the disc map)
 
 
 def extract_peaks(output: torch.Tensor, threshold: float, max_candidates: int) -> list[Peaks]:
@@ -162,6 +174,11 @@ def extract_peaks(output: torch.Tensor, threshold: float, max_candidates: int) -
                 w=np.exp(np.clip(maps[_LOG_W], -3.0, 6.0)).astype(float),
                 h=np.exp(np.clip(maps[_LOG_H], -3.0, 6.0)).astype(float),
                 conf=top_scores[b][keep].cpu().numpy().astype(float),
+                disc=(
+                    np.exp(np.clip(maps[_LOG_DISC], -3.0, 6.0)).astype(float)
+                    if len(maps) > _LOG_DISC
+                    else np.full(len(u), np.nan)
+                ),
             )
         )
     return peaks
@@ -181,6 +198,7 @@ def save_weights(path: str | os.PathLike[str], model: TrackNetLite, extra: dict 
             "channels": list(model.config.channels),
             "frames": model.config.frames,
             "input_width": model.config.input_width,
+            "disc": model.config.disc,
         },
         "state_dict": {key: value.detach().cpu() for key, value in model.state_dict().items()},
         "training": dict(extra or {}),
@@ -210,6 +228,7 @@ def load_weights(path: str | os.PathLike[str] | None = None) -> tuple[TrackNetLi
         channels=tuple(int(c) for c in raw["channels"]),  # type: ignore[arg-type]
         frames=int(raw["frames"]),
         input_width=int(raw["input_width"]),
+        disc=bool(raw.get("disc", False)),
     )
     model = TrackNetLite(config)
     try:
@@ -314,11 +333,15 @@ class LearnedDetector:
             output = self.model(torch.from_numpy(np.stack([item[1] for item in batch])))
         peaks = extract_peaks(output, self.options.threshold, self.options.max_candidates)
         for (frame, _, (scale_x, scale_y)), found in zip(batch, peaks, strict=True):
+            scale = 0.5 * (scale_x + scale_y)
             candidates = [
                 Candidate(
-                    float(u / scale_x), float(v / scale_y), float(w / scale_x), float(h / scale_y), float(c)
+                    float(u / scale_x), float(v / scale_y), float(w / scale_x), float(h / scale_y), float(c),
+                    radius_px=float(0.5 * disc / scale),
                 )
-                for u, v, w, h, c in zip(found.u, found.v, found.w, found.h, found.conf, strict=True)
+                for u, v, w, h, c, disc in zip(
+                    found.u, found.v, found.w, found.h, found.conf, found.disc, strict=True
+                )
             ]
             method = self.options.depth_method
             builder.add(frame, attach_depth(candidates, frame, scene, method, self._background))
@@ -332,6 +355,7 @@ class LearnedDetector:
 class _Clip:
     frames: np.ndarray  # (N, H, W, 3) uint8 at the network's input size
     boxes: list[np.ndarray]  # per frame (K, 4): u, v, w, h in input pixels
+    discs: list[np.ndarray] | None = None  # per frame (K,): disc diameters in input pixels (NaN: unknown)
 
 
 @dataclass(frozen=True)
@@ -363,7 +387,30 @@ def load_training_clip(recording: str | os.PathLike[str], input_width: int = 640
     labels = read_box_labels(recording, len(images), width, height)
     scale = np.array([size[0] / width, size[1] / height, size[0] / width, size[1] / height])
     boxes = [labels.boxes[labels.in_frame(i)] * scale for i in range(len(images))]
-    return _Clip(np.stack([downscale(image, size) for image in images]), boxes)
+    diameters = _disc_diameters(Path(recording), opened.scene, len(images))
+    discs = [
+        np.full(len(frame_boxes), diameters[i] * scale[0] if len(frame_boxes) == 1 else np.nan)
+        for i, frame_boxes in enumerate(boxes)
+    ]
+    return _Clip(np.stack([downscale(image, size) for image in images]), boxes, discs)
+
+
+def _disc_diameters(recording: Path, scene: Scene | None, frames: int) -> np.ndarray:
+    """Per frame, the rendered ball's disc diameter in pixels (``ball_render.csv``; NaN where unknown)."""
+    import csv
+
+    from fmograph.camera import apparent_radius_px
+
+    diameters = np.full(frames, np.nan)
+    truth = recording / "ball_render.csv"
+    if scene is None or not truth.is_file():
+        return diameters
+    with truth.open(newline="") as handle:
+        for row in csv.DictReader(handle):
+            frame, depth = int(row["frame"]), float(row["surface_depth"] or "nan")
+            if 0 <= frame < frames and depth > 0:
+                diameters[frame] = 2.0 * float(apparent_radius_px(scene, depth + scene.ball.radius))
+    return diameters
 
 
 def _targets(boxes: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -469,15 +516,24 @@ def _sample(
     count, height, width = clip.frames.shape[:3]
     labelled = [i for i, boxes in enumerate(clip.boxes) if len(boxes)]
     if labelled and draw < ball_share:
-        index = labelled[int(rng.integers(len(labelled)))]
-        u, v = clip.boxes[index][0, :2]
-        x0 = int(np.clip(u - rng.uniform(0.15, 0.85) * crop, 0, max(width - crop, 0)))
-        y0 = int(np.clip(v - rng.uniform(0.15, 0.85) * crop, 0, max(height - crop, 0)))
+        index, x0, y0 = _around_ball(clip, labelled, crop, rng)
     else:
         index = int(rng.integers(count))
         x0 = int(rng.integers(0, max(width - crop, 0) + 1))
         y0 = int(rng.integers(0, max(height - crop, 0) + 1))
     return _augmented(clip, index, x0, y0, crop, rng)
+
+
+def _around_ball(
+    clip: _Clip, labelled: Sequence[int], crop: int, rng: np.random.Generator
+) -> tuple[int, int, int]:
+    """A labelled frame of the clip and a crop origin (x0, y0) that holds its ball."""
+    height, width = clip.frames.shape[1:3]
+    index = labelled[int(rng.integers(len(labelled)))]
+    u, v = clip.boxes[index][0, :2]
+    x0 = int(np.clip(u - rng.uniform(0.15, 0.85) * crop, 0, max(width - crop, 0)))
+    y0 = int(np.clip(v - rng.uniform(0.15, 0.85) * crop, 0, max(height - crop, 0)))
+    return index, x0, y0
 
 
 def _augmented(
@@ -626,3 +682,82 @@ def train_detector(
         last_loss=losses[-1],
         losses=tuple(losses),
     )
+
+
+def fit_disc_head(
+    model: TrackNetLite,
+    data_dirs: Sequence[str | os.PathLike[str]],
+    steps: int = 400,
+    *,
+    batch_size: int = 24,
+    crop: int = 64,
+    learning_rate: float = 1e-2,
+    seed: int = 0,
+    threads: int | None = None,
+    log: Callable[[str], None] | None = print,
+) -> tuple[TrackNetLite, float]:
+    """The network with its disc map fitted on rendered recordings; the final mean |log error|.
+
+    A box spans the ball's streak over the exposure, so its short side overstates
+    the ball's disc wherever the ball crosses both image axes, and a depth
+    sampler that reads the box as the disc expects the ball nearer than it is.
+    The disc map (``config.disc``) regresses the disc diameter itself, learned
+    from the renderer's truth (``ball_render.csv``: the ball's depth, hence its
+    disc).  Only the small disc head trains (L1 on the log diameter at the
+    ball's cell); the rest of the network is frozen in evaluation mode, so its
+    heat map, offsets and boxes — and every detection — stay bit for bit.
+    """
+    if steps < 1 or batch_size < 1 or crop < 16:
+        raise ValueError("steps and batch_size must be positive, crop at least 16")
+    if threads is not None:
+        torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    if not model.config.disc:
+        widened = TrackNetLite(replace(model.config, disc=True))
+        missing, unexpected = widened.load_state_dict(model.state_dict(), strict=False)
+        assert not unexpected and all(key.startswith("disc_head.") for key in missing)
+        model = widened
+    assert model.disc_head is not None
+    clips = [load_training_clip(path, model.config.input_width) for path in data_dirs]
+    usable = [
+        (clip, [i for i, discs in enumerate(clip.discs or []) if len(discs) and np.isfinite(discs[0])])
+        for clip in clips
+    ]
+    usable = [(clip, frames) for clip, frames in usable if frames]
+    if not usable:
+        raise InputError(data_dirs[0], None, "ball_render.csv", "no recording has the rendered ball's depth")
+    model.eval()
+    for parameter in model.parameters():
+        parameter.requires_grad_(False)
+    parameters = list(model.disc_head.parameters())
+    for parameter in parameters:
+        parameter.requires_grad_(True)
+    optimiser = torch.optim.AdamW(parameters, lr=learning_rate, weight_decay=1e-4)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(
+        optimiser, max_lr=learning_rate, total_steps=steps, pct_start=0.1
+    )
+    error = float("nan")
+    for step in range(steps):
+        inputs, targets, masks = [], [], []
+        for _ in range(batch_size):
+            clip, frames = usable[int(rng.integers(len(usable)))]
+            index, x0, y0 = _around_ball(clip, frames, crop, rng)
+            stacked, _, _, mask = _augmented(clip, index, x0, y0, crop, rng)
+            inputs.append(stacked)
+            masks.append(mask)
+            targets.append(np.full_like(mask, math.log(float(clip.discs[index][0]))))  # type: ignore[index]
+        mask = torch.from_numpy(np.stack(masks))
+        output = model(torch.from_numpy(np.stack(inputs)))[:, _LOG_DISC : _LOG_DISC + 1]
+        loss = ((output - torch.from_numpy(np.stack(targets))).abs() * mask).sum() / mask.sum().clamp(min=1.0)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+        error = float(loss.detach())
+        if log is not None and (step + 1) % 100 == 0:
+            log(f"disc head step {step + 1}/{steps}: mean |log error| {error:.3f}")
+    for parameter in model.parameters():
+        parameter.requires_grad_(True)
+    model.eval()
+    return model, error
