@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from fmograph.detect.learned import DEFAULT_WEIGHTS, fit_disc_head, load_weights, save_weights, train_detector
+from fmograph.detect.learned import DEFAULT_WEIGHTS, add_disc_head, train_detector
 from fmograph.sim.render import render_recording
 from fmograph.sim.scenarios import make_scenario
 
@@ -57,9 +57,7 @@ def main(argv: list[str] | None = None) -> int:
             hard_share=0.3, mining_epochs=(10, 20, 30),
         )  # fmt: skip
         # Second stage: the disc map (the ball's diameter, streak taken out) on the frozen network.
-        model, notes = load_weights(args.out)
-        model, disc_error = fit_disc_head(model, recordings, steps=400, seed=0, threads=args.threads)
-        save_weights(args.out, model, {**notes, "disc_head": {"steps": 400, "final_error": disc_error}})
+        disc_error = add_disc_head(args.out, recordings, steps=400, seed=0, threads=args.threads)
     loss = f"loss {report.first_loss:.3f} → {report.last_loss:.3f}"
     disc = f"disc |log error| {disc_error:.3f}"
     print(f"{report.steps} steps in {report.seconds:.0f} s, {loss}, {disc} → {args.out}")

@@ -607,7 +607,7 @@ def _add_train_detector(subparsers: argparse._SubParsersAction[argparse.Argument
 
 
 def _run_train_detector(args: argparse.Namespace) -> int:
-    from fmograph.detect.learned import fit_disc_head, load_weights, save_weights, train_detector
+    from fmograph.detect.learned import add_disc_head, train_detector
 
     if min(args.epochs, args.steps, args.batch) < 1 or args.crop < 16:
         args.parser.error("--epochs, --steps and --batch must be positive, --crop at least 16")
@@ -634,17 +634,13 @@ def _run_train_detector(args: argparse.Namespace) -> int:
         mining_epochs=mine_at,
     )
     if args.disc_steps > 0:
-        model, notes = load_weights(args.out)
         try:
-            model, disc_error = fit_disc_head(
-                model, args.recordings, args.disc_steps, seed=args.seed, threads=args.threads,
+            add_disc_head(
+                args.out, args.recordings, args.disc_steps, seed=args.seed, threads=args.threads,
                 log=lambda line: print(f"fmograph train-detector: {line}", file=sys.stderr),
             )  # fmt: skip
         except InputError as error:  # recordings without the renderer's truth: the weights stay box-only
             print(f"fmograph train-detector: disc map not fitted: {error}", file=sys.stderr)
-        else:
-            disc = {"steps": args.disc_steps, "final_error": disc_error}
-            save_weights(args.out, model, {**notes, "disc_head": disc})
     print(
         f"fmograph train-detector: {report.recordings} recordings ({report.labelled_frames} of "
         f"{report.frames} frames labelled), {report.steps} steps in {report.seconds:.0f} s, loss "

@@ -355,7 +355,7 @@ class LearnedDetector:
 class _Clip:
     frames: np.ndarray  # (N, H, W, 3) uint8 at the network's input size
     boxes: list[np.ndarray]  # per frame (K, 4): u, v, w, h in input pixels
-    discs: list[np.ndarray] | None = None  # per frame (K,): disc diameters in input pixels (NaN: unknown)
+    discs: np.ndarray | None = None  # per frame: the ball's disc diameter in input pixels (NaN: unknown)
 
 
 @dataclass(frozen=True)
@@ -387,29 +387,27 @@ def load_training_clip(recording: str | os.PathLike[str], input_width: int = 640
     labels = read_box_labels(recording, len(images), width, height)
     scale = np.array([size[0] / width, size[1] / height, size[0] / width, size[1] / height])
     boxes = [labels.boxes[labels.in_frame(i)] * scale for i in range(len(images))]
+    # A frame's disc belongs to its label only where it has one ball.
+    single = np.array([len(frame_boxes) == 1 for frame_boxes in boxes])
     diameters = _disc_diameters(Path(recording), opened.scene, len(images))
-    discs = [
-        np.full(len(frame_boxes), diameters[i] * scale[0] if len(frame_boxes) == 1 else np.nan)
-        for i, frame_boxes in enumerate(boxes)
-    ]
+    discs = np.where(single, diameters * scale[0], np.nan)
     return _Clip(np.stack([downscale(image, size) for image in images]), boxes, discs)
 
 
 def _disc_diameters(recording: Path, scene: Scene | None, frames: int) -> np.ndarray:
     """Per frame, the rendered ball's disc diameter in pixels (``ball_render.csv``; NaN where unknown)."""
-    import csv
-
     from fmograph.camera import apparent_radius_px
+    from fmograph.io.csvtable import read_csv_table
 
     diameters = np.full(frames, np.nan)
     truth = recording / "ball_render.csv"
     if scene is None or not truth.is_file():
         return diameters
-    with truth.open(newline="") as handle:
-        for row in csv.DictReader(handle):
-            frame, depth = int(row["frame"]), float(row["surface_depth"] or "nan")
-            if 0 <= frame < frames and depth > 0:
-                diameters[frame] = 2.0 * float(apparent_radius_px(scene, depth + scene.ball.radius))
+    table = read_csv_table(truth)
+    table.require("frame", "surface_depth")
+    frame, depth = table.integers("frame"), table.floats("surface_depth", empty=np.nan)
+    known = (frame >= 0) & (frame < frames) & (depth > 0)
+    diameters[frame[known]] = 2.0 * apparent_radius_px(scene, depth[known] + scene.ball.radius)
     return diameters
 
 
@@ -507,11 +505,8 @@ def _sample(
     draw = rng.random()
     if hard_negatives is not None and len(hard_negatives) and draw >= 1.0 - hard_share:
         clip_index, index, u, v = hard_negatives[int(rng.integers(len(hard_negatives)))]
-        clip, index = clips[int(clip_index)], int(index)
-        height, width = clip.frames.shape[1:3]
-        x0 = int(np.clip(u - rng.uniform(0.15, 0.85) * crop, 0, max(width - crop, 0)))
-        y0 = int(np.clip(v - rng.uniform(0.15, 0.85) * crop, 0, max(height - crop, 0)))
-        return _augmented(clip, index, x0, y0, crop, rng)
+        clip = clips[int(clip_index)]
+        return _augmented(clip, int(index), *_crop_holding(clip, u, v, crop, rng), crop, rng)
     clip = clips[int(rng.integers(len(clips)))]
     count, height, width = clip.frames.shape[:3]
     labelled = [i for i, boxes in enumerate(clip.boxes) if len(boxes)]
@@ -528,12 +523,17 @@ def _around_ball(
     clip: _Clip, labelled: Sequence[int], crop: int, rng: np.random.Generator
 ) -> tuple[int, int, int]:
     """A labelled frame of the clip and a crop origin (x0, y0) that holds its ball."""
-    height, width = clip.frames.shape[1:3]
     index = labelled[int(rng.integers(len(labelled)))]
     u, v = clip.boxes[index][0, :2]
+    return (index, *_crop_holding(clip, u, v, crop, rng))
+
+
+def _crop_holding(clip: _Clip, u: float, v: float, crop: int, rng: np.random.Generator) -> tuple[int, int]:
+    """A crop origin (x0, y0) that puts pixel (u, v) at a random place 15–85 % across the crop."""
+    height, width = clip.frames.shape[1:3]
     x0 = int(np.clip(u - rng.uniform(0.15, 0.85) * crop, 0, max(width - crop, 0)))
     y0 = int(np.clip(v - rng.uniform(0.15, 0.85) * crop, 0, max(height - crop, 0)))
-    return index, x0, y0
+    return x0, y0
 
 
 def _augmented(
@@ -720,11 +720,8 @@ def fit_disc_head(
         model = widened
     assert model.disc_head is not None
     clips = [load_training_clip(path, model.config.input_width) for path in data_dirs]
-    usable = [
-        (clip, [i for i, discs in enumerate(clip.discs or []) if len(discs) and np.isfinite(discs[0])])
-        for clip in clips
-    ]
-    usable = [(clip, frames) for clip, frames in usable if frames]
+    known = [(clip, np.flatnonzero(np.isfinite(clip.discs))) for clip in clips if clip.discs is not None]
+    usable = [(clip, frames.tolist()) for clip, frames in known if frames.size]
     if not usable:
         raise InputError(data_dirs[0], None, "ball_render.csv", "no recording has the rendered ball's depth")
     model.eval()
@@ -746,7 +743,7 @@ def fit_disc_head(
             stacked, _, _, mask = _augmented(clip, index, x0, y0, crop, rng)
             inputs.append(stacked)
             masks.append(mask)
-            targets.append(np.full_like(mask, math.log(float(clip.discs[index][0]))))  # type: ignore[index]
+            targets.append(np.full_like(mask, math.log(float(clip.discs[index]))))  # type: ignore[index]
         mask = torch.from_numpy(np.stack(masks))
         output = model(torch.from_numpy(np.stack(inputs)))[:, _LOG_DISC : _LOG_DISC + 1]
         loss = ((output - torch.from_numpy(np.stack(targets))).abs() * mask).sum() / mask.sum().clamp(min=1.0)
@@ -761,3 +758,19 @@ def fit_disc_head(
         parameter.requires_grad_(True)
     model.eval()
     return model, error
+
+
+def add_disc_head(
+    weights: str | os.PathLike[str],
+    data_dirs: Sequence[str | os.PathLike[str]],
+    steps: int = 400,
+    *,
+    seed: int = 0,
+    threads: int | None = None,
+    log: Callable[[str], None] | None = print,
+) -> float:
+    """:func:`fit_disc_head` on the network in ``weights``, written back with its notes; the error."""
+    model, notes = load_weights(weights)
+    model, error = fit_disc_head(model, data_dirs, steps, seed=seed, threads=threads, log=log)
+    save_weights(weights, model, {**notes, "disc_head": {"steps": steps, "final_error": error}})
+    return error
