@@ -229,3 +229,28 @@ def penalise_recurring(
     report.candidates = len(penalised)
     report.candidates_with_depth = int(np.count_nonzero(np.isfinite(penalised.depth)))
     return penalised, report.depth_sigma[keep]
+
+
+def one_ball_confidence(frame: np.ndarray, conf: np.ndarray, ceiling: float = 1.0 - 1e-6) -> np.ndarray:
+    """Each candidate's probability of being *the* ball, given that a frame holds at most one.
+
+    A heat-map peak's confidence ``c`` is the network's belief that a ball lies
+    there, scored as if no other peak existed.  A racquetball court holds one
+    ball, so the peaks of a frame are rival explanations: with odds ``c/(1 − c)``
+    for each peak and odds 1 for "no ball here", the posterior of peak ``i`` is
+    ``odds_i / (1 + Σ_j odds_j)`` over the frame's peaks (the single-target
+    association probability of a PDA filter with a flat clutter prior).  A lone
+    peak keeps its confidence; a weak peak beside a strong one (a hand beside the
+    ball) falls, and two equal peaks share.  ``ceiling`` keeps a saturated peak's
+    odds finite.
+    """
+    frame = np.asarray(frame, dtype=np.int64)
+    conf = np.asarray(conf, dtype=float)
+    if conf.size == 0:
+        return conf.copy()
+    clipped = np.clip(conf, 0.0, ceiling)
+    odds = clipped / (1.0 - clipped)
+    frames, slot = np.unique(frame, return_inverse=True)
+    total = np.zeros(len(frames))
+    np.add.at(total, slot, odds)
+    return odds / (1.0 + total[slot])

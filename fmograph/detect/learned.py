@@ -8,7 +8,10 @@ resolution (CenterNet-style): a ball heat map, a sub-cell offset, the log box
 size and, with ``NetworkConfig.disc``, the log diameter of the ball's disc
 (:func:`fit_disc_head`): a box spans the streak over the exposure, the disc is
 what the depth sampler's size test needs.  Peaks of the heat map (3×3 local
-maxima above ``threshold``) are the candidates and their heat is the confidence.
+maxima above ``threshold``) are the candidates.  Their heat scores each peak as if
+it were alone; a frame holds one ball, so with ``one_ball`` (the default) the
+reported confidence is each peak's posterior of being that ball against the
+frame's other peaks (:func:`fmograph.detect.base.one_ball_confidence`).
 
 The network is an encoder-decoder of ~80 k parameters (16-32-48 channels, a
 stride-2 stem, two poolings, skip connections): small enough to train on the
@@ -51,6 +54,7 @@ from fmograph.detect.base import (
     FrameLike,
     attach_depth,
     iterate_frames,
+    one_ball_confidence,
     penalise_recurring,
 )
 from fmograph.errors import InputError
@@ -254,6 +258,7 @@ class LearnedOptions:
     threads: int | None = None  # torch CPU threads (None: torch's default)
     depth_method: DepthMethod = "cluster"
     static_penalty: float = 0.5  # see fmograph.detect.base.penalise_recurring; 0 turns it off
+    one_ball: bool = True  # conf: posterior of being the frame's one ball (base.one_ball_confidence)
 
 
 class LearnedDetector:
@@ -310,6 +315,8 @@ class LearnedDetector:
         detections, report.depth_sigma = penalise_recurring(
             detections, report, options.static_penalty, 2.0, 30, options.threshold
         )
+        if options.one_ball:
+            detections = replace(detections, conf=one_ball_confidence(detections.frame, detections.conf))
         report.seconds = time.perf_counter() - started
         self.last_report = report
         return detections
