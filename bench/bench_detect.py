@@ -14,6 +14,7 @@ depth PNGs + YOLO labels) and read back, so frames carry the video codec's artef
   ``--threads`` CPU threads.
 
     .venv/bin/python bench/bench_detect.py [--scenarios 1,2,3,4,5] [--sizes 640x384,1248x704]
+                                           [--seed 0] [--detectors classical,learned] [--no-one-ball]
 """
 
 from __future__ import annotations
@@ -100,6 +101,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--weights", default=str(DEFAULT_WEIGHTS))
     parser.add_argument("--conf", type=float, default=0.3, help="confidence threshold for P, R, F1")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--no-one-ball", action="store_true",
+        help="learned: report each peak's own heat, not its one-ball posterior (LearnedOptions.one_ball)",
+    )  # fmt: skip
     parser.add_argument("--workdir", type=Path, help="keep the rendered recordings here (default: temporary)")
     args = parser.parse_args(argv)
     cv2.setNumThreads(args.threads)
@@ -115,9 +120,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"learned: skipped, no weights at {args.weights}")
                 continue
             model, notes = load_weights(args.weights)
-            detectors[name] = LearnedDetector(LearnedOptions(weights=args.weights), model=model)
+            options = LearnedOptions(weights=args.weights, one_ball=not args.no_one_ball)
+            detectors[name] = LearnedDetector(options, model=model)
             trained = f"{notes.get('steps', '?')} steps, {notes.get('seconds', 0):.0f} s training"
-            print(f"learned: {args.weights} ({trained})")
+            off = ", one-ball posterior off" if args.no_one_ball else ""
+            print(f"learned: {args.weights} ({trained}){off}")
         else:
             parser.error(f"unknown detector {name!r}")
     with tempfile.TemporaryDirectory() as temporary:
