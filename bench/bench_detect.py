@@ -15,6 +15,7 @@ depth PNGs + YOLO labels) and read back, so frames carry the video codec's artef
 
     .venv/bin/python bench/bench_detect.py [--scenarios 1,2,3,4,5] [--sizes 640x384,1248x704]
                                            [--seed 0] [--detectors classical,learned] [--no-one-ball]
+                                           [--no-flip-average]
 """
 
 from __future__ import annotations
@@ -105,6 +106,10 @@ def main(argv: list[str] | None = None) -> int:
         "--no-one-ball", action="store_true",
         help="learned: report each peak's own heat, not its one-ball posterior (LearnedOptions.one_ball)",
     )  # fmt: skip
+    parser.add_argument(
+        "--no-flip-average", action="store_true",
+        help="learned: the network's maps of each frame alone, not averaged with its mirror image",
+    )  # fmt: skip
     parser.add_argument("--workdir", type=Path, help="keep the rendered recordings here (default: temporary)")
     args = parser.parse_args(argv)
     cv2.setNumThreads(args.threads)
@@ -120,10 +125,13 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"learned: skipped, no weights at {args.weights}")
                 continue
             model, notes = load_weights(args.weights)
-            options = LearnedOptions(weights=args.weights, one_ball=not args.no_one_ball)
+            options = LearnedOptions(
+                weights=args.weights, one_ball=not args.no_one_ball, flip_average=not args.no_flip_average
+            )
             detectors[name] = LearnedDetector(options, model=model)
             trained = f"{notes.get('steps', '?')} steps, {notes.get('seconds', 0):.0f} s training"
             off = ", one-ball posterior off" if args.no_one_ball else ""
+            off += ", mirror average off" if args.no_flip_average else ""
             print(f"learned: {args.weights} ({trained}){off}")
         else:
             parser.error(f"unknown detector {name!r}")

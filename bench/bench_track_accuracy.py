@@ -2,6 +2,7 @@
 
     python bench/bench_track_accuracy.py [--seeds 0,1] [--scenarios 1,2,3,4,5] [--detector classical]
                                          [--workers 2] [--out bench/results/bench_track_accuracy.txt]
+                                         [--no-flip-average]
 
 Per scenario and seed, at 1280×720: the shot is rendered to an RGB-D recording
 (``sim.render.render_recording``) and run through the whole pipeline
@@ -31,7 +32,7 @@ import numpy as np
 from fmograph.camera import project, surface_depth
 from fmograph.metrics import ade
 from fmograph.model import Detections
-from fmograph.pipeline import track_recording
+from fmograph.pipeline import make_detector, track_recording
 from fmograph.sim.noise import NoiseParams, detections_from_truth
 from fmograph.sim.render import render_recording
 from fmograph.sim.scenarios import SimulatedShot, make_scenario
@@ -88,7 +89,7 @@ def near_truth(detections: Detections, shot: SimulatedShot) -> np.ndarray:
     return np.hypot(detections.u - u[frames], detections.v - v[frames]) < TRUE_ROW_RADIUS_PX
 
 
-def run_one(scenario: str, seed: int, detector: str) -> Row:
+def run_one(scenario: str, seed: int, detector: str, flip_average: bool = True) -> Row:
     started = time.perf_counter()
     shot = make_scenario(scenario, seed, resolution="720p")
     truth = shot.flight.truth(visible=shot.in_view)
@@ -99,7 +100,8 @@ def run_one(scenario: str, seed: int, detector: str) -> Row:
     with tempfile.TemporaryDirectory(prefix="fmograph_bench_track_") as tmp:
         recording = Path(tmp) / "recording"
         render_recording(shot, recording, seed=seed)
-        result = track_recording(recording, scene=shot.scene, detector=detector)  # type: ignore[arg-type]
+        found = make_detector(detector, flip_average=flip_average)  # type: ignore[arg-type]
+        result = track_recording(recording, scene=shot.scene, detector=found)
     rendered = result.detections
     without_sigma = replace(rendered, depth_sigma=None)
     no_depth = np.full(len(rendered), np.nan)
@@ -164,13 +166,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--detector", default="classical", choices=("classical", "learned"))
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="also write the table here")
+    parser.add_argument(
+        "--no-flip-average", action="store_true",
+        help="learned: one network pass per frame, not averaged with its mirror image",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     seeds = [int(seed) for seed in args.seeds.split(",")]
-    jobs = [(scenario, seed, args.detector) for scenario in args.scenarios.split(",") for seed in seeds]
+    flip = not args.no_flip_average
+    jobs = [(scenario, seed, args.detector, flip) for scenario in args.scenarios.split(",") for seed in seeds]
     started = time.perf_counter()
     with ProcessPoolExecutor(max(args.workers, 1)) as pool:
         rows = list(pool.map(run_one, *zip(*jobs, strict=True)))
-    table = format_table(rows, args.detector) + f"\n\ntotal {time.perf_counter() - started:.0f} s"
+    described = args.detector + (", mirror average off" if args.detector == "learned" and not flip else "")
+    table = format_table(rows, described) + f"\n\ntotal {time.perf_counter() - started:.0f} s"
     print(table)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

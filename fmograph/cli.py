@@ -386,6 +386,10 @@ def _add_track(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     parser.add_argument("--scene", metavar="SCENE", help="scene JSON (default: RECORDING/scene.json)")
     parser.add_argument("--detector", choices=("classical", "learned"), default="classical")
     parser.add_argument("--weights", metavar="PATH", help="learned detector weights (default: shipped)")
+    parser.add_argument(
+        "--no-flip-average", action="store_true",
+        help="learned: one pass of the network per frame, not averaged with its mirror image (2x faster)",
+    )  # fmt: skip
     parser.add_argument("--mode", choices=("batch", "online", "reference"), default="batch")
     parser.add_argument("--detections", metavar="PATH", help="detections CSV (default: beside TRACK)")
     parser.add_argument("--forecast", type=_positive_seconds, default=0.0, metavar="SECONDS")
@@ -396,7 +400,7 @@ def _add_track(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
 
 def _run_track(args: argparse.Namespace) -> int:
     from fmograph.io.scene import read_scene
-    from fmograph.pipeline import track_recording
+    from fmograph.pipeline import make_detector, track_recording
 
     scene = read_scene(args.scene) if args.scene else None
     result = track_recording(
@@ -404,8 +408,7 @@ def _run_track(args: argparse.Namespace) -> int:
         out=args.out,
         detections_out=args.detections,
         scene=scene,
-        detector=args.detector,
-        weights=args.weights,
+        detector=make_detector(args.detector, args.weights, flip_average=not args.no_flip_average),
         mode=args.mode,
         forecast=args.forecast,
         progress=not args.no_progress,

@@ -45,7 +45,11 @@ class TrackResult:
     seconds: dict[str, float] = field(default_factory=dict)
 
 
-def make_detector(name: DetectorName, weights: str | os.PathLike[str] | None = None) -> Any:
+def make_detector(
+    name: DetectorName, weights: str | os.PathLike[str] | None = None, *, flip_average: bool = True
+) -> Any:
+    """The named detector with its defaults; ``weights`` and ``flip_average`` apply to the learned one
+    (``flip_average=False``: half the network's cost, see ``LearnedOptions.flip_average``)."""
     if name == "classical":
         from fmograph.detect.classical import ClassicalDetector
 
@@ -57,7 +61,9 @@ def make_detector(name: DetectorName, weights: str | os.PathLike[str] | None = N
             raise InputError(
                 None, None, "detector", f"the learned detector is unavailable: {error}"
             ) from error
-        return LearnedDetector.load(weights) if weights is not None else LearnedDetector.load()
+        from fmograph.detect.learned import LearnedOptions
+
+        return LearnedDetector.load(weights, LearnedOptions(flip_average=flip_average))
     raise InputError(None, None, "detector", f"unknown detector {name!r}; expected classical or learned")
 
 
@@ -145,7 +151,7 @@ def track_recording(
     out: str | os.PathLike[str] | None = None,
     detections_out: str | os.PathLike[str] | None = None,
     scene: Scene | None = None,
-    detector: DetectorName = "classical",
+    detector: DetectorName | Any = "classical",
     weights: str | os.PathLike[str] | None = None,
     mode: Literal["batch", "online", "reference"] = "batch",
     forecast: float = 0.0,
@@ -160,7 +166,9 @@ def track_recording(
     ``detections.csv`` beside ``out``) when ``out`` is given.  ``decode_ahead`` frames are
     decoded on other threads while the detector works (0: decode in the caller's thread).
     ``TrackResult.seconds`` splits the wall time into stages.  ``workers`` > 1: the batch
-    smoother's processes (``fmograph.smooth``'s ``workers``).
+    smoother's processes (``fmograph.smooth``'s ``workers``).  ``detector`` is a name for
+    ``make_detector`` or a detector of one's own configuring (an object with
+    ``detect(frames, scene=...) -> Detections``; ``weights`` is then ignored).
 
     >>> result = track_recording("rec/", out="rec/track.csv")     # doctest: +SKIP
     >>> result.track.position.shape                                # doctest: +SKIP
@@ -188,7 +196,7 @@ def track_recording(
             f"the scene's camera is {scene.camera.width}x{scene.camera.height} but the colour frames are "
             f"{width}x{height}: its intrinsics belong to another resolution",
         )
-    found = make_detector(detector, weights)
+    found = make_detector(detector, weights) if isinstance(detector, str) else detector
     started = time.perf_counter()
     source = prefetched_frames(recording, decode_ahead) if decode_ahead > 0 else recording.frames()
     frames = _TimedFrames(source)

@@ -298,3 +298,29 @@ def test_the_disc_map_reaches_the_depth_sampler() -> None:
     assert peaks.disc.tolist() == pytest.approx([3.0])
     (plain,) = extract_peaks(model(torch.zeros(1, 9, 64, 96)), threshold=0.5, max_candidates=3)
     assert np.isnan(plain.disc).all()
+
+
+def test_flip_averaged_maps_make_the_detector_mirror_equivariant() -> None:
+    torch.manual_seed(5)
+    model = TrackNetLite(TINY).eval()
+    clip = ball_clip(6, seed=4)
+    width = clip.frames[0].shape[1]
+    plain = [(i, i / 60.0, rgb) for i, rgb in enumerate(clip.frames)]
+    mirrored = [(i, i / 60.0, np.ascontiguousarray(rgb[:, ::-1])) for i, rgb in enumerate(clip.frames)]
+    options = dict(threshold=0.0, max_candidates=3, static_penalty=0.0)
+
+    def run(frames: list, flip_average: bool) -> np.ndarray:
+        detector = LearnedDetector(LearnedOptions(flip_average=flip_average, **options), model=model)
+        found = detector.detect(frames)
+        order = np.lexsort((-found.conf, found.frame))
+        return np.column_stack([found.frame, found.u, found.v, found.conf])[order]
+
+    direct, reflected = run(plain, True), run(mirrored, True)
+    assert direct.shape == reflected.shape and len(direct) > 6
+    assert np.array_equal(direct[:, 0], reflected[:, 0])
+    assert np.allclose(direct[:, 1], width - reflected[:, 1], atol=1e-3)
+    assert np.allclose(direct[:, 2], reflected[:, 2], atol=1e-3)
+    assert np.allclose(direct[:, 3], reflected[:, 3], rtol=1e-5, atol=0.0)
+    # the plain network is not mirror-equivariant, so the checks above can fail
+    single, single_reflected = run(plain, False), run(mirrored, False)
+    assert not np.allclose(single[:, 3], single_reflected[:, 3], rtol=1e-5, atol=0.0)

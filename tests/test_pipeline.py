@@ -107,3 +107,32 @@ def test_a_scene_for_another_resolution_is_bad_input(recording_folder: Path) -> 
     expected = f"camera is {2 * camera.width}x{2 * camera.height} but the colour frames are {camera.width}x"
     with pytest.raises(InputError, match=expected):
         track_recording(recording_folder, scene=other)
+
+
+def test_a_configured_detector_is_used_as_given(recording_folder: Path) -> None:
+    from fmograph.detect.learned import LearnedDetector
+    from fmograph.pipeline import make_detector
+
+    one_pass = make_detector("learned", flip_average=False)
+    assert isinstance(one_pass, LearnedDetector) and not one_pass.options.flip_average
+    assert make_detector("learned").options.flip_average
+    by_name = track_recording(recording_folder, detector="learned")
+    given = track_recording(recording_folder, detector=make_detector("learned"))
+    plain = track_recording(recording_folder, detector=one_pass)
+    assert np.array_equal(by_name.detections.u, given.detections.u)
+    assert np.array_equal(by_name.detections.conf, given.detections.conf)
+    # one network pass per frame scores the ball differently from the mirror average
+    assert not np.array_equal(by_name.detections.conf, plain.detections.conf)
+
+
+def test_track_cli_runs_the_learned_network_once_on_request(recording_folder: Path, tmp_path: Path) -> None:
+    from fmograph.cli import main
+    from fmograph.io.detections import read_detections
+    from fmograph.pipeline import make_detector
+
+    out = tmp_path / "track.csv"
+    command = ["track", str(recording_folder), "--out", str(out), "--detector", "learned", "--no-progress"]
+    assert main([*command, "--no-flip-average"]) == 0
+    written = read_detections(tmp_path / "detections.csv")
+    expected = track_recording(recording_folder, detector=make_detector("learned", flip_average=False))
+    assert np.allclose(written.conf, expected.detections.conf, atol=1e-6)

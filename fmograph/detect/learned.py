@@ -11,7 +11,9 @@ what the depth sampler's size test needs.  Peaks of the heat map (3×3 local
 maxima above ``threshold``) are the candidates.  Their heat scores each peak as if
 it were alone; a frame holds one ball, so with ``one_ball`` (the default) the
 reported confidence is each peak's posterior of being that ball against the
-frame's other peaks (:func:`fmograph.detect.base.one_ball_confidence`).
+frame's other peaks (:func:`fmograph.detect.base.one_ball_confidence`).  With
+``flip_average`` (the default) the maps are the average over each frame triple
+and its mirror image (:func:`flip_averaged`), at twice the network's cost.
 
 The network is an encoder-decoder of ~80 k parameters (16-32-48 channels, a
 stride-2 stem, two poolings, skip connections): small enough to train on the
@@ -119,6 +121,21 @@ class TrackNetLite(nn.Module):
         if self.disc_head is None:
             return self.head(up)
         return torch.cat([self.head(up), self.disc_head(up)], dim=1)
+
+
+def flip_averaged(model: nn.Module, frames: torch.Tensor) -> torch.Tensor:
+    """The network's maps averaged over each input and its mirror image (test-time augmentation).
+
+    A ball looks the same mirrored, a player's limb beside it need not score the same, and two
+    looks at a ball of a few pixels halve the variance of its heat.  The mirror's maps are
+    flipped back; its x offset changes sign (a cell's centre maps to the mirrored cell's centre).
+    The average is flip-equivariant: a mirrored clip gives the mirrored detections.
+    """
+    direct = model(frames)
+    mirrored = torch.flip(model(torch.flip(frames, dims=[3])), dims=[3])
+    sign = torch.ones(direct.shape[1], dtype=direct.dtype, device=direct.device)
+    sign[_OFFSET_X] = -1.0
+    return 0.5 * (direct + mirrored * sign[None, :, None, None])
 
 
 def input_size(width: int, height: int, input_width: int) -> tuple[int, int]:
@@ -259,6 +276,7 @@ class LearnedOptions:
     depth_method: DepthMethod = "cluster"
     static_penalty: float = 0.5  # see fmograph.detect.base.penalise_recurring; 0 turns it off
     one_ball: bool = True  # conf: posterior of being the frame's one ball (base.one_ball_confidence)
+    flip_average: bool = True  # average the maps of each frame and its mirror image (flip_averaged)
 
 
 class LearnedDetector:
@@ -336,8 +354,9 @@ class LearnedDetector:
         self, batch: list[tuple[Frame, np.ndarray, tuple[float, float]]], builder: DetectionBuilder,
         scene: Scene | None,
     ) -> None:  # fmt: skip
+        inputs = torch.from_numpy(np.stack([item[1] for item in batch]))
         with torch.inference_mode():
-            output = self.model(torch.from_numpy(np.stack([item[1] for item in batch])))
+            output = flip_averaged(self.model, inputs) if self.options.flip_average else self.model(inputs)
         peaks = extract_peaks(output, self.options.threshold, self.options.max_candidates)
         for (frame, _, (scale_x, scale_y)), found in zip(batch, peaks, strict=True):
             scale = 0.5 * (scale_x + scale_y)
