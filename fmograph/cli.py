@@ -388,7 +388,7 @@ def _add_track(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     parser.add_argument("--weights", metavar="PATH", help="learned detector weights (default: shipped)")
     parser.add_argument(
         "--no-flip-average", action="store_true",
-        help="learned: one pass of the network per frame, not averaged with its mirror image (2x faster)",
+        help="learned: one pass of the network per frame, not averaged with its mirror image (half its cost)",
     )  # fmt: skip
     parser.add_argument("--mode", choices=("batch", "online", "reference"), default="batch")
     parser.add_argument("--detections", metavar="PATH", help="detections CSV (default: beside TRACK)")
