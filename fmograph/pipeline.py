@@ -56,13 +56,11 @@ def make_detector(
         return ClassicalDetector()
     if name == "learned":
         try:
-            from fmograph.detect.learned import LearnedDetector
+            from fmograph.detect.learned import LearnedDetector, LearnedOptions
         except ImportError as error:  # pragma: no cover - the module ships with the package
             raise InputError(
                 None, None, "detector", f"the learned detector is unavailable: {error}"
             ) from error
-        from fmograph.detect.learned import LearnedOptions
-
         return LearnedDetector.load(weights, LearnedOptions(flip_average=flip_average))
     raise InputError(None, None, "detector", f"unknown detector {name!r}; expected classical or learned")
 
